@@ -26,9 +26,11 @@ from pathlib import Path
 
 import viser
 
+from app.api.security import OriginPolicy, is_loopback
 from app.robot.model import RobotModel
 from app.runtime import params as P
-from app.ui.drives import DriveMonitor, DrivePanel
+from app.ui import guard
+from app.ui.drives import DriveMonitor, DrivePanel, drives_armed
 from app.ui.plots import History, PlotsView
 from app.ui.scene import SceneView
 from app.ui.status import badge_html, status_html
@@ -65,29 +67,48 @@ def setup_theme(server: viser.ViserServer, title: str = "riskspace"):
 
 
 class Gate:
-    """Beyond loopback (a token exists) the HTTP API refuses changes without the token; so does
-    the UI: each browser types it once (an Unlock box only that browser sees) before its
-    changes are applied. Viewing, the view toggles, disarming and STOP stay open to everyone."""
+    """Who may do what, decided on the server per browser (viser client id).
 
-    def __init__(self, token: str | None):
+    A token always exists (``serve`` prints it). Arming the drives always needs the browser to be
+    unlocked with it — on loopback too, where the confirmation offers the token to a same-origin
+    loopback browser so local use stays one click. With ``lock_changes`` (bound beyond loopback)
+    every change needs an unlocked browser; :func:`app.ui.guard.install_message_filter` drops the
+    changes of the others before viser stores or broadcasts them. STOP stays open to everyone."""
+
+    def __init__(self, token: str, lock_changes: bool):
+        if not token:
+            raise ValueError("the UI gate needs a token")
         self.token = token
+        self.lock_changes = bool(lock_changes)
         self._ok: set[int] = set()
         self._lock = threading.Lock()
 
     @property
-    def active(self) -> bool:
-        return self.token is not None
+    def active(self) -> bool:  # changes need the token
+        return self.lock_changes
 
-    def allowed(self, event) -> bool:
-        if self.token is None or event.client_id is None:
+    def may_change(self, client_id) -> bool:
+        if not self.lock_changes:
             return True
         with self._lock:
-            return event.client_id in self._ok
+            return client_id in self._ok
 
-    def unlock(self, client_id: int, typed: str) -> bool:
+    def may_arm(self, client_id) -> bool:
+        with self._lock:
+            return client_id in self._ok
+
+    def allowed(self, event) -> bool:
+        if event.client_id is None:  # a write made from Python, not a browser
+            return True
+        return self.may_change(event.client_id)
+
+    def check(self, typed: str) -> bool:
         import hmac
 
-        if self.token is None or hmac.compare_digest(typed.strip().encode(), self.token.encode()):
+        return hmac.compare_digest(str(typed).strip().encode(), self.token.encode())
+
+    def unlock(self, client_id: int, typed: str) -> bool:
+        if self.check(typed):
             with self._lock:
                 self._ok.add(client_id)
             return True
@@ -102,14 +123,26 @@ class UiServer:
     """The live UI around one engine (an in-process Engine or an EngineProcess)."""
 
     def __init__(self, engine, host: str = "127.0.0.1", port: int = 8080, token: str | None = None, drives=None,
-                 api_url: str | None = None, recordings_dir: Path | str | None = None):
+                 api_url: str | None = None, recordings_dir: Path | str | None = None, lock_changes: bool | None = None,
+                 allow_origins=(), allow_hosts=(), clock=time.monotonic):
+        """``token``: arming always needs it (one is generated when None); ``lock_changes``: every
+        change needs it too (default: when bound beyond loopback); ``allow_origins`` /
+        ``allow_hosts``: beyond the server's own (see :mod:`app.api.security`); ``clock``: for the
+        arm confirmation's time-out."""
+        import secrets
+
         self.engine = engine
-        self.token = token
+        self.token = token or secrets.token_urlsafe(18)
         self.drives = drives
         self.api_url = api_url
         self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else None
+        policy = OriginPolicy(host, allow_origins, allow_hosts)  # raises on a malformed --allow-host
+        guard.check_installed()  # Origin/Host in front of viser's websocket, or no UI at all
         self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
         self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
+        guard.register_policy(self.port, policy)
+        if lock_changes is None:
+            lock_changes = not is_loopback(host)
         self.host = host
         self.url = f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
         self.robot = RobotModel()
@@ -120,7 +153,8 @@ class UiServer:
         self.errors: list[str] = []  # frame errors (kept, not raised: the UI must not die)
         self.worker = CommandWorker(self._on_result)
         self.monitor = DriveMonitor(drives)
-        self.gate = Gate(token)
+        self.gate = Gate(self.token, lock_changes)
+        self._refused_at: dict[int, float] = {}
         server = self.server
         gui = server.gui
         setup_theme(server)
@@ -136,11 +170,13 @@ class UiServer:
                 self.status = gui.add_html(status_html({}))
             with tabs.add_tab("Tune", viser.Icon.ADJUSTMENTS):
                 self.message = gui.add_html(_msg_html(None, "changes go through the same validation as the HTTP API"))
-                self.tuning = TuningPanel(gui, engine, self.worker, self.message, gate=self.gate, refuse=self._locked)
+                self.tuning = TuningPanel(gui, engine, self.worker, self.message, gate=self.gate, refuse=self._locked,
+                                          armed=self._armed)
             with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
                 self._build_run(gui)
             with tabs.add_tab("Drives", viser.Icon.ENGINE):
-                self.drive_panel = DrivePanel(gui, drives, self.monitor, token, engine, self._notify, self.robot.joint_names)
+                self.drive_panel = DrivePanel(gui, drives, self.monitor, self.gate, engine, self._notify, self.robot.joint_names,
+                                              clock=clock, offer_token=self._offer_token)
             with tabs.add_tab("Help", viser.Icon.HELP):
                 gui.add_markdown(help_markdown())
             self.tabs = tabs
@@ -151,9 +187,11 @@ class UiServer:
             plots.set_width(380)
             self.plots_panel = plots
         self.stop_button.on_click(lambda event: self.drive_panel.stop(event.client))
+        stop_uuid = {self.stop_button._impl.uuid}
+        guard.install_message_filter(server, self.gate.may_change, allowed_uuids=lambda: stop_uuid, on_refused=self._refused)
         if self.gate.active:
             server.on_client_connect(self._add_unlock)
-            server.on_client_disconnect(lambda client: self.gate.forget(client.client_id))
+        server.on_client_disconnect(self._forget)
         self._thread = threading.Thread(target=self._run, name="ui-frames", daemon=True)
         self._thread.start()
 
@@ -187,8 +225,10 @@ class UiServer:
         def _(event):
             if event.client_id is None or self.scenario.value not in scen:
                 return
-            if not self.gate.allowed(event):
+            refused = not self.gate.allowed(event)
+            if refused:
                 self._locked(event.client)
+            if refused or self._refuse_armed(event.client, f"scenario {self.scenario.value}"):
                 cur = (self.engine.snapshot() or {}).get("scenario")
                 if cur in self.scenario.options:
                     self.scenario.value = cur
@@ -201,6 +241,8 @@ class UiServer:
             if not self.gate.allowed(event):
                 return self._locked(event.client)
             action = event.target.value
+            if action in ("reset", "step") and self._refuse_armed(event.client, action):
+                return
             steps = None
             if action == "step":
                 rate = ((self.engine.snapshot() or {}).get("loop") or {}).get("rate_hz") or 1000.0
@@ -235,7 +277,7 @@ class UiServer:
 
         from app.errors import ParamError
 
-        if not re.match(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$", name) or ".." in name:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", name) or ".." in name:
             raise ParamError("name", "letters, digits, '_', '.', '-' only (at most 64), no path")
         folder = self.recordings_dir or Path("recordings")
         folder.mkdir(parents=True, exist_ok=True)
@@ -272,6 +314,50 @@ class UiServer:
 
     def _locked(self, client):
         self._notify(client, "Locked", "this server is bound beyond loopback: type the token in the Unlock box first", "red")
+
+    def _refused(self, client_id, message):
+        """A dropped message (app.ui.guard): say so to that browser, at most every 2 s."""
+        now = time.monotonic()
+        if now - self._refused_at.get(client_id, -1e9) < 2.0:
+            return
+        self._refused_at[client_id] = now
+        client = self.server.get_clients().get(client_id)
+        if client is not None:
+            self._locked(client)
+
+    def _forget(self, client):
+        self.gate.forget(client.client_id)
+        self._refused_at.pop(client.client_id, None)
+        self.drive_panel.forget(client.client_id)
+
+    def _offer_token(self, client) -> str:
+        """The token, pre-filled in the arm confirmation, for a same-origin browser on this
+        computer only (loopback address, loopback Origin); empty for everyone else."""
+        info = guard.peer(self.server, client.client_id)
+        if not info or not info.get("address") or not is_loopback(info["address"]):
+            return ""
+        origin = info.get("origin")
+        if origin is None or not origin.lower().startswith("http://"):
+            return ""
+        from app.api.security import split_host
+
+        parsed = split_host(origin[len("http://"):])
+        if parsed is None or parsed[1] != self.port or not is_loopback(parsed[0].strip("[]")):
+            return ""
+        return self.token
+
+    def _armed(self) -> bool:
+        return drives_armed(self.drives)
+
+    def _refuse_armed(self, client, what: str) -> bool:
+        """True (and the browser is told) when the drives are armed: ``what`` would move the real
+        arm hard, so it waits until they are disarmed."""
+        if not self._armed():
+            return False
+        why = f"{what}: the drives are armed — disarm first"
+        self.message.content = _msg_html(False, why)
+        self._notify(client, "Refused", why, "red")
+        return True
 
     # ------------------------------------------------------------------ feedback
     def _notify(self, client, title: str, body: str, color: str | None = None):
@@ -357,6 +443,7 @@ class UiServer:
         self.worker.stop()
         self.monitor.stop()
         self.server.stop()
+        guard.unregister_policy(self.port)
 
 
 class _RateMeter:

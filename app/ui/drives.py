@@ -19,7 +19,6 @@ The drive object (``app.drives.streamer.DriveStreamer``, or None) is used only t
 
 from __future__ import annotations
 
-import hmac
 import html
 import math
 import threading
@@ -199,25 +198,67 @@ def stop_text(st: dict) -> str | None:
     return None
 
 
-class DrivePanel:
-    """The toggle (in the Drives tab) and the STOP button (built by the caller, wired here)."""
+def drives_armed(drives) -> bool:
+    """``drives.armed`` (DriveStreamer's property), False without drives or when it cannot say."""
+    if drives is None:
+        return False
+    try:
+        return bool(getattr(drives, "armed", False))
+    except Exception:  # noqa: BLE001 - a dead port: the interlocks have disarmed
+        return False
 
-    def __init__(self, gui, drives, monitor: DriveMonitor, token: str | None, engine, notify, joint_names=()):
+
+CONFIRM_TIMEOUT_S = 30.0
+
+
+class Confirmation:
+    """An open "Stream to the drives?" dialog: it belongs to the browser that opened it."""
+
+    def __init__(self, client_id, opened_s: float, elements: dict):
+        self.client_id = client_id
+        self.opened_s = opened_s
+        self.elements = elements
+
+    @property
+    def modal(self):
+        return self.elements["modal"]
+
+
+class DrivePanel:
+    """The toggle (in the Drives tab) and the STOP button (built by the caller, wired here).
+
+    Each browser gets its own confirmation (built with its ``client.gui``, so only it sees it and
+    only it can press its buttons); it is closed when that browser disconnects or after
+    ``CONFIRM_TIMEOUT_S`` (``clock``, injectable), so nobody can hold arming hostage. Arming needs
+    the browser to be unlocked (``gate.may_arm``) or the token typed in the dialog (pre-filled by
+    ``offer_token(client)`` for a same-origin browser on this computer)."""
+
+    def __init__(self, gui, drives, monitor: DriveMonitor, gate, engine, notify, joint_names=(), clock=None,
+                 offer_token=None, confirm_timeout_s: float = CONFIRM_TIMEOUT_S):
+        import time
+
         self.gui = gui
         self.joint_names = tuple(joint_names)
         self.drives = drives
         self.monitor = monitor
-        self.token = token
+        self.gate = gate
         self.engine = engine
         self.notify = notify  # (client or None, title, body, color)
+        self.clock = clock or time.monotonic
+        self.offer_token = offer_token or (lambda client: "")
+        self.confirm_timeout_s = float(confirm_timeout_s)
         self._lock = threading.Lock()
-        self._confirming = False
+        self.confirmations: dict[int, Confirmation] = {}
         self.toggle = gui.add_checkbox("stream to drives", False,
                                        hint="send the controller's joint commands to the real drives (asks first)")
         self.info = gui.add_html(self._info_html(None))
-        self.modal = None  # the open confirmation, if any
-        self.confirm: dict = {}  # its elements (modal, token, arm, cancel), for tests
+        self.confirm: dict = {}  # the newest confirmation's elements (modal, token, arm, cancel), for tests
         self.toggle.on_update(self._on_toggle)
+
+    @property
+    def modal(self):
+        c = self.confirm.get("modal")
+        return c if c is not None and not c.closed else None
 
     # ------------------------------------------------------------------ STOP
     def stop(self, client=None):
@@ -265,14 +306,14 @@ class DrivePanel:
             self.notify(event.client, "Cannot stream to the drives", why, "red")
             return
         with self._lock:
-            if self._confirming:
-                return
-            self._confirming = True
+            if event.client_id in self.confirmations:
+                return  # this browser's dialog is open already
+            self.confirmations[event.client_id] = None  # reserved
         try:
             self._open_confirmation(event.client, st)
         except Exception:
             with self._lock:
-                self._confirming = False
+                self.confirmations.pop(event.client_id, None)
             raise
 
     def _disarm(self, client):
@@ -285,10 +326,42 @@ class DrivePanel:
             self.notify(client, "Disarm failed", str(exc), "red")
         self.monitor.refresh()
 
+    def close_confirmation(self, client_id, why: str | None = None):
+        """Close (and forget) that browser's dialog, if it has one."""
+        with self._lock:
+            conf = self.confirmations.pop(client_id, None)
+        if conf is None:
+            return
+        try:
+            if not conf.modal.closed:
+                conf.modal.close()
+        except Exception:  # noqa: BLE001 - the browser has gone
+            pass
+        if why:
+            self.notify(None if client_id is None else self._client(conf), "Drives", why, "blue")
+
+    @staticmethod
+    def _client(conf):
+        return conf.elements.get("client")
+
+    def forget(self, client_id):
+        """The browser disconnected: its dialog goes with it."""
+        self.close_confirmation(client_id)
+
+    def expire(self):
+        """Close every dialog older than the time-out (called by the UI's poll)."""
+        now = self.clock()
+        with self._lock:
+            old = [cid for cid, c in self.confirmations.items()
+                   if c is not None and now - c.opened_s > self.confirm_timeout_s]
+        for cid in old:
+            self.close_confirmation(cid, f"the arm confirmation expired after {self.confirm_timeout_s:g} s: nothing armed")
+
     def _open_confirmation(self, client, st: dict):
-        gui = client.gui if client is not None else self.gui
+        gui = client.gui
+        cid = client.client_id
         modal = gui.add_modal("Stream to the drives?")
-        self.modal = modal
+        need_token = not self.gate.may_arm(cid)
         with modal:
             gui.add_html(
                 "<div style='font-size:.9em'>The arm will follow the controller. Check the offsets between where "
@@ -296,30 +369,41 @@ class DrivePanel:
                 "a large offset means a jump when streaming starts.</div>"
                 f"<div style='margin:8px 0 4px 0'><b>Ports:</b> {html.escape(ports_text(st))}</div>"
                 + offsets_html(st, self._q_now(), self.joint_names))
-            token_in = gui.add_text("token", "", hint="this server is bound beyond loopback: type the token it printed at start") \
-                if self.token is not None else None
+            token_in = None
+            if need_token:
+                offered = self.offer_token(client)
+                token_in = gui.add_text("token", offered,
+                                        hint="arming needs the token printed at start (RISKSPACE_TOKEN)"
+                                             + ("; offered here because this browser is on this computer" if offered else ""))
             err = gui.add_html("")
             go = gui.add_button("Arm and stream", color="red")
             cancel = gui.add_button("Cancel")
-        self.confirm = {"modal": modal, "token": token_in, "arm": go, "cancel": cancel, "error": err}
+        elements = {"modal": modal, "token": token_in, "arm": go, "cancel": cancel, "error": err, "client": client}
+        conf = Confirmation(cid, self.clock(), elements)
+        with self._lock:
+            self.confirmations[cid] = conf
+        self.confirm = elements
 
-        def close():
+        def mine() -> bool:
             with self._lock:
-                self._confirming = False
-            if not modal.closed:
-                modal.close()
-            self.modal = None
+                return self.confirmations.get(cid) is conf
 
         @cancel.on_click
         def _(event):
-            close()
-            self._set_toggle(False)
+            self.close_confirmation(cid)
+            self._set_toggle(drives_armed(self.drives))
 
         @go.on_click
         def _(event):
-            if token_in is not None and not hmac.compare_digest(token_in.value.strip().encode(), self.token.encode()):
-                err.content = "<div style='color:#c92a2a;font-weight:600'>wrong token: the drives stay off</div>"
+            if event.client_id != cid or not mine():
                 return
+            if self.clock() - conf.opened_s > self.confirm_timeout_s:
+                self.close_confirmation(cid, "the arm confirmation expired: nothing armed, open it again")
+                return
+            if not self.gate.may_arm(cid):
+                if token_in is None or not self.gate.unlock(cid, token_in.value):
+                    err.content = "<div style='color:#c92a2a;font-weight:600'>wrong token: the drives stay off</div>"
+                    return
             why = refusal(self.drives, self.monitor.refresh())
             if why is not None:
                 err.content = f"<div style='color:#c92a2a;font-weight:600'>{html.escape(why)}</div>"
@@ -330,18 +414,16 @@ class DrivePanel:
             except (RiskspaceError, Exception) as exc:  # noqa: BLE001 - refusal with a message
                 err.content = f"<div style='color:#c92a2a;font-weight:600'>refused: {html.escape(str(exc))}</div>"
                 return
-            close()
+            self.close_confirmation(cid)
             st2 = self.monitor.refresh() or {}
             self._set_toggle(bool(st2.get("armed", True)))
             self.notify(event.client, "Drives armed", "streaming the controller's commands; STOP disarms at once", "red")
 
     # ------------------------------------------------------------------ poll (UI thread, ~2 Hz)
     def poll(self):
+        self.expire()
         st = self.monitor.status
-        with self._lock:
-            confirming = self._confirming
-        if not confirming:
-            self._set_toggle(bool(st and st.get("armed")))
+        self._set_toggle(bool(st and st.get("armed")))
         self.info.content = self._info_html(None)
 
     def _q_now(self):
@@ -372,10 +454,10 @@ class DrivePanel:
             parts.append(offsets_html(st, self._q_now(), self.joint_names))
         if why:
             parts.append(f"<div style='color:#c92a2a;font-weight:600'>{html.escape(why)}</div>")
-        if self.token is not None:
-            parts.append("<div style='color:#868e96'>bound beyond loopback: arming asks for the token.</div>")
+        parts.append("<div style='color:#868e96'>arming asks for the token printed at start (offered in the dialog to a "
+                     "browser on this computer).</div>")
         return "<div style='font-size:.85em;padding:0 10px'>" + "<br>".join(parts) + "</div>"
 
 
-__all__ = ["DriveMonitor", "DrivePanel", "refusal", "offsets_html", "joint_rows", "ports_text"]
+__all__ = ["DriveMonitor", "DrivePanel", "drives_armed", "refusal", "offsets_html", "joint_rows", "ports_text"]
 

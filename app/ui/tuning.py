@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 from app.errors import ParamError, RiskspaceError
 from app.runtime import params as P
 
-TOUCH_HOLD_S = 0.6  # after the user moves a control, the poll leaves it alone this long
+TOUCH_HOLD_S = 0.6
+ARMED_REFUSED = ("task", "controller")  # a switch would move the real arm hard: refused while armed  # after the user moves a control, the poll leaves it alone this long
 
 
 @dataclass
@@ -106,8 +107,9 @@ def _round_to(x: float, step: float) -> float:
 class TuningPanel:
     """Builds the controls in the current GUI container; ``poll(params)`` keeps them in sync."""
 
-    def __init__(self, gui, engine, worker: CommandWorker, message_html, gate=None, refuse=None):
+    def __init__(self, gui, engine, worker: CommandWorker, message_html, gate=None, refuse=None, armed=None):
         self.gui = gui
+        self.armed = armed or (lambda: False)  # () -> bool: the drives are armed (task/controller then wait)
         self.engine = engine
         self.gate = gate  # .allowed(event): may this browser change things (token beyond loopback)
         self.refuse = refuse  # (client) -> None: say why not
@@ -156,6 +158,13 @@ class TuningPanel:
                 binding.shown = None
             if self.refuse is not None:
                 self.refuse(client)
+            return
+        moving = [k for k in ARMED_REFUSED if k in changes and changes[k] != self.engine.params.get(k)]
+        if moving and event is not None and self.armed():
+            if binding is not None:
+                binding.touched_s = 0.0
+                binding.shown = None
+            self.worker._on_result(Job(", ".join(moving), None, client=client), False, "the drives are armed — disarm first")
             return
         if binding is not None:
             binding.touched_s = time.monotonic()

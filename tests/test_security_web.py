@@ -1,0 +1,215 @@
+"""Issue 9 (web half): Origin and Host checks on the UI websocket and the HTTP API, the UI gate
+enforced on the server per browser, commands refused while the drives are armed, and the small
+bounds (names, body sizes, unknown fields). Everything over real loopback sockets: the
+``websockets`` client for the UI, raw HTTP for the API."""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import json
+import time
+
+import httpx
+import msgspec
+import pytest
+import viser
+import websockets
+import zstandard
+from viser import _messages as vm
+
+from app.api.server import ApiServer, create_app
+from app.runtime.engine import Engine, EngineConfig
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+TOKEN = "t0ken-for-tests"
+
+
+def _decode(frame: bytes) -> list[dict]:
+    """One server->browser websocket frame (viser 1.1.1 layout) -> its messages."""
+    n_inner = int.from_bytes(frame[:8], "little")
+    n_comp = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + n_comp], max_output_size=n_inner)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+async def _ws_open(port: int, origin: str | None, host: str | None = None):
+    """A real websocket client on loopback; ``host``: the name in the URL (the Host header)."""
+    headers = {} if origin is None else {"Origin": origin}
+    return await websockets.connect(f"ws://{host or f'127.0.0.1:{port}'}", subprotocols=[SUBPROTOCOL], additional_headers=headers,
+                                    host="127.0.0.1", port=port, open_timeout=10, max_size=None)
+
+
+def _raw_http(port: int, method: str, path: str, headers: dict, body: bytes | None = None):
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
+    for k, v in headers.items():
+        conn.putheader(k, v)
+    if body is not None:
+        conn.putheader("Content-Length", str(len(body)))
+    conn.endheaders()
+    if body is not None:
+        conn.send(body)
+    r = conn.getresponse()
+    data = r.read()
+    conn.close()
+    return r.status, data
+
+
+# ---------------------------------------------------------------------------- the UI websocket
+@pytest.fixture(scope="module")
+def ui():
+    from app.ui.app import UiServer
+
+    eng = Engine(EngineConfig(rate_hz=200, realtime=True, scenario="exp2", source="sim:exp2"))
+    eng.start()
+    server = UiServer(eng, host="127.0.0.1", port=0, token=TOKEN, lock_changes=True, allow_origins=("http://ops.example:9999",))
+    yield {"engine": eng, "ui": server}
+    server.stop()
+    eng.stop()
+
+
+def test_ui_websocket_refuses_a_foreign_origin(ui):
+    port = ui["ui"].port
+
+    async def go():
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            await _ws_open(port, "http://evil.example")
+        assert e.value.response.status_code == 403
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            await _ws_open(port, "null")
+        assert e.value.response.status_code == 403
+        # its own origin, an --allow-origin entry, and no Origin at all are served
+        for origin in (f"http://127.0.0.1:{port}", f"http://localhost:{port}", "http://ops.example:9999", None):
+            ws = await _ws_open(port, origin)
+            first = _decode(await asyncio.wait_for(ws.recv(), 10))
+            assert first, origin
+            await ws.close()
+
+    asyncio.run(go())
+
+
+def test_ui_refuses_a_foreign_host(ui):
+    port = ui["ui"].port
+
+    async def go():
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            await _ws_open(port, None, host=f"rebound.example:{port}")
+        assert 400 <= e.value.response.status_code < 500
+
+    asyncio.run(go())
+    status, _ = _raw_http(port, "GET", "/", {"Host": f"rebound.example:{port}"})
+    assert 400 <= status < 500
+    status, body = _raw_http(port, "GET", "/", {"Host": f"127.0.0.1:{port}"})
+    assert status == 200 and b"<html" in body.lower()
+    status, _ = _raw_http(port, "GET", "/", {"Host": "127.0.0.1:1"})  # the right name, the wrong port
+    assert 400 <= status < 500
+
+
+# ---------------------------------------------------------------------------- the UI gate, per browser
+def _encode(msg) -> bytes:
+    return msgspec.msgpack.encode(msg.as_serializable_dict([]))
+
+
+CAMERA = vm.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(2.0, 2.0, 2.0), fov=1.0, near=0.01, far=100.0,
+                                image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
+
+
+class Browser:
+    """A scripted viser client over a real websocket: it sends what the page would send and keeps
+    every message the server sends it."""
+
+    def __init__(self, port: int, origin: str):
+        self.port, self.origin = port, origin
+        self.seen: list[dict] = []
+
+    async def __aenter__(self):
+        self.ws = await _ws_open(self.port, self.origin)
+        await self.ws.send(_encode(CAMERA))  # viser counts a browser as connected after its first camera message
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.ws.close()
+
+    async def send(self, msg):
+        await self.ws.send(_encode(msg))
+
+    async def until(self, pred, timeout_s: float = 15.0, since: int = 0):
+        """Read frames until a message (the ``since``-th seen or later) satisfies ``pred``."""
+        checked = since
+        async with asyncio.timeout(timeout_s):
+            while True:
+                for m in self.seen[checked:]:
+                    if pred(m):
+                        return m
+                checked = len(self.seen)
+                self.seen.extend(_decode(await self.ws.recv()))
+
+    async def drain(self, timeout_s: float = 0.5):
+        try:
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    self.seen.extend(_decode(await self.ws.recv()))
+        except TimeoutError:
+            pass
+
+
+def _updates(uuid):
+    return lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid
+
+
+def test_locked_browser_changes_are_never_stored_or_broadcast(ui):
+    """Beyond loopback: a browser without the token moves a slider; viser would store the value and
+    send it to every browser before any callback runs. The guard drops it first: the engine, the
+    stored value and the other browser never see it, and that browser is told the stored value."""
+    eng, server = ui["engine"], ui["ui"]
+    slider = server.tuning.controls["dbar_C_m"]
+    uuid = server.element_id(slider)
+    before_engine, before_shown = eng.params["dbar_C_m"], slider.value
+    origin = f"http://127.0.0.1:{server.port}"
+
+    async def go():
+        async with Browser(server.port, origin) as attacker, Browser(server.port, origin) as operator:
+            await attacker.until(lambda m: m.get("type") == "GuiSliderMessage" and m.get("uuid") == uuid)
+            await operator.until(lambda m: m.get("type") == "GuiSliderMessage" and m.get("uuid") == uuid)
+            mark = len(attacker.seen)
+            await attacker.send(vm.GuiUpdateMessage(uuid, {"value": 0.9}))
+            back = await attacker.until(_updates(uuid), since=mark)  # only to that browser: the stored value
+            assert back["updates"]["value"] == pytest.approx(before_shown)
+            # other props are the server's, from anyone
+            await attacker.send(vm.GuiUpdateMessage(uuid, {"disabled": True, "value": 0.8}))
+            await attacker.send(vm.ShareUrlRequest())  # a public tunnel: never
+            await operator.drain()
+            assert not any(_updates(uuid)(m) and m["updates"].get("value") in (0.9, 0.8) for m in operator.seen)
+
+    asyncio.run(go())
+    assert eng.params["dbar_C_m"] == before_engine
+    assert slider.value == before_shown and not slider.disabled
+    assert server.server._share_tunnel is None
+
+
+def test_unlocked_browser_changes_apply(ui):
+    """The same browser, once it typed the token in its own unlock box, changes the engine."""
+    eng, server = ui["engine"], ui["ui"]
+    slider = server.tuning.controls["dbar_C_m"]
+    uuid = server.element_id(slider)
+    origin = f"http://127.0.0.1:{server.port}"
+    target = 0.37 if eng.params["dbar_C_m"] != 0.37 else 0.41
+
+    async def go():
+        async with Browser(server.port, origin) as b:
+            box = await b.until(lambda m: m.get("type") == "GuiTextMessage" and m["props"].get("label") == "token")
+            button = await b.until(lambda m: m.get("type") == "GuiButtonMessage" and m["props"].get("label") == "unlock")
+            await b.send(vm.GuiUpdateMessage(box["uuid"], {"value": "wrong"}))
+            await b.send(vm.GuiUpdateMessage(button["uuid"], {"value": True}))
+            await b.until(lambda m: m.get("type") == "NotificationShowMessage" and "Wrong token" in json.dumps(m))
+            await b.send(vm.GuiUpdateMessage(box["uuid"], {"value": TOKEN}))
+            await b.send(vm.GuiUpdateMessage(button["uuid"], {"value": True}))
+            await b.until(lambda m: m.get("type") == "NotificationShowMessage" and "Unlocked" in json.dumps(m))
+            await b.send(vm.GuiUpdateMessage(uuid, {"value": target}))
+            t0 = time.monotonic()
+            while eng.params["dbar_C_m"] != target and time.monotonic() - t0 < 15:
+                await asyncio.sleep(0.05)
+
+    asyncio.run(go())
+    assert eng.params["dbar_C_m"] == target
