@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from app.errors import RiskspaceError
+from app.skeleton.flood import standing_pose
 from app.skeleton.format import (
     MAX_BODIES,
     MAX_DATAGRAM_BYTES,
@@ -32,13 +33,14 @@ from app.skeleton.joints import (
 
 
 def _frame(sensor="kinect_v1", units="m", bodies=((1, 2),), frame="camera", t=1.5) -> dict:
-    """A valid wire frame; ``bodies``: (id, state for every joint)."""
+    """A valid wire frame; ``bodies``: (id, state for every joint): standing people (a plausible
+    body size) 2.5 m in front of the camera, with a few cm of Kinect-like noise."""
     n = JOINT_COUNTS[sensor]
     s = 1000.0 if units == "mm" else 1.0
     rng = np.random.default_rng(0)
     out = []
-    for bid, state in bodies:
-        xyz = (rng.uniform(-1, 1, (n, 3)) + [0, 0, 2.5]) * s
+    for k, (bid, state) in enumerate(bodies):
+        xyz = (standing_pose(sensor, (0.6 * k - 1.0, -1.0, 2.5)) + rng.normal(0.0, 0.02, (n, 3))) * s
         out.append({"id": bid, "joints": [[float(x), float(y), float(z), state] for x, y, z in xyz]})
     return {"schema": "skel/1", "t": t, "sensor": sensor, "units": units, "frame": frame, "bodies": out}
 
@@ -360,3 +362,24 @@ def test_frames_are_not_mutated_by_parsing():
     snapshot = copy.deepcopy(d)
     parse_frame(d)
     assert d == snapshot
+
+
+# ------------------------------------------------------------------------------ body size
+def test_body_size_is_a_reason_and_judged_from_tracked_long_bones_only():
+    from app.skeleton.format import MAX_BODY_HEIGHT_M, MIN_BODY_HEIGHT_M, body_height_m
+
+    assert {"body_size", "duplicate_t", "out_of_order"} <= set(REASONS)
+    assert (MIN_BODY_HEIGHT_M, MAX_BODY_HEIGHT_M) == (0.5, 2.5)
+    for sensor in SENSORS:
+        J = standing_pose(sensor)
+        n = len(J)
+        h = body_height_m(J, np.full(n, 2), sensor)
+        assert 1.6 < h < 1.8
+        assert body_height_m(J * 1000.0, np.full(n, 2), sensor, "mm") == pytest.approx(h)
+        assert body_height_m(J, np.full(n, 1), sensor) is None  # inferred joints are not used
+        assert body_height_m(J, np.zeros(n), sensor) is None
+    d = _frame(units="mm")
+    for j in d["bodies"][0]["joints"]:
+        j[:3] = [v / 1000.0 for v in j[:3]]  # metres in a frame declared mm
+    err = _reject(d, "body_size", "bodies[0]", "0.5-2.5 m", "'mm'")
+    assert err.field == "bodies[0]"

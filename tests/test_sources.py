@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from app.errors import ParamError
+from app.skeleton.flood import standing_pose
 from app.skeleton.format import FrameError, RejectCounter, frame_to_bytes, parse_frame
 from app.skeleton.frame import Body, SkeletonFrame
 from app.skeleton.joints import KINECT_V2_JOINTS
@@ -21,9 +22,12 @@ from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource, ma
 WAIT_S = 3.0
 
 
-def _frame(t=1.0, bid=1, sensor="kinect_v1", n=20, x0=0.0) -> SkeletonFrame:
-    joints = np.column_stack([x0 + np.linspace(0.0, 1.0, n), np.full(n, 0.1), np.linspace(0.0, 1.7, n)])
-    state = np.full(n, 2, dtype=np.int8)
+def _frame(t=1.0, bid=1, sensor="kinect_v1", n=None, x0=0.0) -> SkeletonFrame:
+    """A standing person (a plausible body size); ``n``: a wrong joint count, for the rejects."""
+    joints = standing_pose(sensor, (x0, 0.1, 0.0))
+    if n is not None:
+        joints = np.resize(joints, (n, 3))
+    state = np.full(len(joints), 2, dtype=np.int8)
     return SkeletonFrame(t_s=t, sensor=sensor, units="m", frame="camera", bodies=(Body(bid, joints, state),))
 
 
@@ -83,9 +87,10 @@ def test_udp_delivers_valid_frames(udp):
     src, sink, rc, send = udp
     assert src.port > 0
     frames = [_frame(t=0.1 * k, x0=0.01 * k) for k in range(5)]
-    for f in frames:
+    got = []
+    for f in frames:  # one at a time (a burst would be latest-frame-wins: see test_intake)
         send(frame_to_bytes(f))
-    got = sink.take(5)
+        got += sink.take(1)
     assert len(got) == 5 and all(_same(a, b) for a, b in zip(got, frames))
     assert rc.accepted == 5 and rc.total == 0
 
@@ -156,11 +161,12 @@ def test_udp_oversized_over_ipv6_loopback():
 
 def test_udp_survives_a_failing_sink_and_stops_quickly():
     rc, sink = RejectCounter(), Collector(fail_first=2)
-    src = UdpSource("127.0.0.1", 0, sink, rc).start()
+    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for k in range(3):
             tx.sendto(frame_to_bytes(_frame(t=float(k))), ("127.0.0.1", src.port))
+            assert _until(lambda: src.frames == k + 1)
         got = sink.take(1)
         assert len(got) == 1 and got[0].t_s == 2.0
         assert src.sink_errors == 2 and src.frames == 3
@@ -173,9 +179,12 @@ def test_udp_survives_a_failing_sink_and_stops_quickly():
 
 
 # ------------------------------------------------------------------------------ OSC
+OSC_POSE = standing_pose("kinect_v2", (2.0, -0.2, -1.0))  # camera space [m]: a standing person
+
+
 def _send_body(client, bid, joints=KINECT_V2_JOINTS, state=lambda i: "Tracked", hands=True):
     for i, name in enumerate(joints):
-        client.send_message(f"/bodies/{bid}/joints/{name}", [0.01 * i, -0.2 + 0.05 * i, 2.0 + 0.001 * i, state(i)])
+        client.send_message(f"/bodies/{bid}/joints/{name}", [*OSC_POSE[i].tolist(), state(i)])
     if hands:
         client.send_message(f"/bodies/{bid}/hands/Left", ["Open", "High"])
         client.send_message(f"/bodies/{bid}/hands/Right", ["Closed", "Low"])
@@ -202,8 +211,7 @@ def test_osc_full_body_gives_one_frame(osc):
     assert (f.sensor, f.units, f.frame, len(f.bodies)) == ("kinect_v2", "m", "camera", 1)
     b = f.bodies[0]
     assert b.id == bid and b.joints.shape == (25, 3)
-    np.testing.assert_allclose(b.joints[:, 0], 0.01 * np.arange(25), atol=1e-6)  # OSC floats are 32-bit
-    np.testing.assert_allclose(b.joints[:, 2], 2.0 + 0.001 * np.arange(25), atol=1e-6)
+    np.testing.assert_allclose(b.joints, OSC_POSE, atol=1e-6)  # OSC floats are 32-bit
     assert list(b.state) == [(2, 1, 0)[i % 3] for i in range(25)]
     parse_frame(f.to_json())  # a valid skel/1 frame
     time.sleep(0.1)
@@ -261,8 +269,9 @@ def test_osc_legacy_three_arguments_and_kinect_v1_names():
     src = OscSource("127.0.0.1", 0, sink, rc, sensor="kinect_v1").start()
     try:
         c = SimpleUDPClient("127.0.0.1", src.port)
+        pose = standing_pose("kinect_v1", (0.0, 0.0, 1.5))
         for i, name in enumerate(KINECT_V1_JOINTS):
-            c.send_message(f"/bodies/5/joints/{name}", [0.0, 0.1 * i, 1.5])
+            c.send_message(f"/bodies/5/joints/{name}", pose[i].tolist())
         got = sink.take(1)
         assert len(got) == 1 and got[0].sensor == "kinect_v1" and got[0].bodies[0].joints.shape == (20, 3)
         assert (got[0].bodies[0].state == 2).all()

@@ -19,7 +19,29 @@ Rules (beyond "a JSON object with exactly the keys schema, t, sensor, units, fra
 * NaN / Infinity literals (which Python's json accepts) and numbers that overflow to inf
   (``1e400``) are ``non_finite``; duplicate keys in an object are ``duplicate_key``;
 * input longer than ``max_bytes`` (default :data:`MAX_FRAME_BYTES`; UDP sources pass
-  :data:`MAX_DATAGRAM_BYTES`) is ``oversized`` -- checked before decoding.
+  :data:`MAX_DATAGRAM_BYTES`) is ``oversized`` -- checked before decoding;
+* every body must have a plausible size (``body_size``, see :func:`body_height_m`): its
+  stature estimated from its *tracked* long limb bones must lie in
+  [:data:`MIN_BODY_HEIGHT_M`, :data:`MAX_BODY_HEIGHT_M`] (0.5-2.5 m). This catches metres
+  declared as millimetres (a 2 mm person) and garbage coordinates; a body with fewer than
+  :data:`MIN_SIZE_BONES` such bones tracked is not judged (accepted).
+
+Body size rule (posture- and occlusion-robust): bone lengths do not change with posture, so the
+estimate uses the four long limb segments every sensor has -- upper arm (shoulder-elbow),
+forearm (elbow-wrist), thigh (hip-knee), shank (knee-ankle) -- each divided by its typical
+fraction of stature (:data:`STATURE_FRACTIONS`, Drillis & Contini 1966 as tabulated in Winter,
+*Biomechanics and Motor Control of Human Movement*: 0.186, 0.146, 0.245, 0.246), and takes the
+median over the bones whose two ends are both *tracked* (state 2; inferred joints are guesses
+and are not used). A crouching or sitting person keeps their bone lengths, so they are judged
+like a standing one; a person seen only from the waist up (or only one arm: upper arm +
+forearm) is judged from what is visible; fewer than two such bones tracked: not judged. A frame
+is refused if any of its bodies is implausible (the whole frame: a units mix-up affects every
+body). Kinect joint centres carry a few cm of error, so an adult's estimate scatters by ~10-20 %
+-- far inside the 5x margin between the bounds and a real person.
+
+Not checked here (stateful, per sender): the ordering of ``t`` -- the sources refuse a ``t``
+that is not newer than the last one accepted from the same sender and sensor
+(``duplicate_t`` / ``out_of_order``, see :mod:`app.skeleton.sources`).
 """
 
 from __future__ import annotations
@@ -34,7 +56,7 @@ import numpy as np
 
 from app.errors import RiskspaceError
 from app.skeleton.frame import FRAMES, SCHEMA, SENSORS, UNITS, Body, SkeletonFrame
-from app.skeleton.joints import JOINT_COUNTS
+from app.skeleton.joints import JOINT_COUNTS, SENSOR_MAPS
 
 MAX_DATAGRAM_BYTES = 65507  # largest UDP payload over IPv4
 MAX_FRAME_BYTES = 256 * 1024  # one NDJSON line or one API body
@@ -42,6 +64,10 @@ MAX_BODIES = 6  # Kinect v1/v2 track at most 6 people
 MAX_COORD_M = 10.0  # |x|, |y|, |z| bound [m]; no Kinect sees farther than ~8 m
 MAX_BODY_ID = 2**64  # ids in [0, MAX_BODY_ID)
 UNIT_SCALE_TO_M = {"m": 1.0, "mm": 1e-3}
+MIN_BODY_HEIGHT_M = 0.5  # a small child; a 2 mm "person" (metres sent as mm) is far below
+MAX_BODY_HEIGHT_M = 2.5
+MIN_SIZE_BONES = 2  # tracked long limb bones needed to judge a body's size
+STATURE_FRACTIONS = {"upper_arm": 0.186, "forearm": 0.146, "thigh": 0.245, "shank": 0.246}
 STATES = (0, 1, 2)
 
 TOP_KEYS = ("schema", "t", "sensor", "units", "frame", "bodies")
@@ -65,6 +91,18 @@ REASONS = (
     "joint_value",  # a joint not [x, y, z, state] of the right types / state not in {0,1,2}
     "non_finite",  # NaN or inf anywhere
     "out_of_range",  # a coordinate beyond MAX_COORD_M
+    "body_size",  # a body's estimated stature outside [MIN_BODY_HEIGHT_M, MAX_BODY_HEIGHT_M]
+    "duplicate_t",  # t equal to the last accepted t of the same sender+sensor (sources)
+    "out_of_order",  # t older than the last accepted t of the same sender+sensor (sources)
+)
+
+# Datagrams the sources drop before or instead of delivering them (counted like rejects, by
+# these codes; see app.skeleton.sources): not a problem with the frame itself.
+DROP_REASONS = (
+    "superseded",  # a newer frame of the same sender+sensor replaced it before delivery
+    "rate",  # the sender exceeded its datagram budget (dropped before decoding)
+    "not_allowed",  # the sender is not in the source's allow-list
+    "senders",  # too many distinct senders at once (the source's bounded table is full)
 )
 
 assert tuple(JOINT_COUNTS) == SENSORS, "joints.SENSOR_MAPS and frame.SENSORS disagree"
@@ -209,11 +247,7 @@ def _short(v) -> str:
     return r if len(r) <= 40 else r[:37] + "..."
 
 
-def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> SkeletonFrame:
-    """Validate one ``skel/1`` frame (raw bytes, a str, or an already-decoded dict) and return
-    it as a :class:`SkeletonFrame` (joint arrays read-only, in the frame's own units and
-    frame). Raises :class:`FrameError` on anything outside the contract."""
-    obj = data if isinstance(data, dict) else _decode(data, max_bytes)
+def _check_top(obj: dict) -> tuple[float, str, str]:
     _check_keys(obj, TOP_KEYS, "")
 
     if obj["schema"] != SCHEMA:
@@ -230,7 +264,16 @@ def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> S
     for key, valid in (("sensor", SENSORS), ("units", UNITS), ("frame", FRAMES)):
         if not isinstance(obj[key], str) or obj[key] not in valid:
             raise FrameError(key, f"{key} {_short(obj[key])} is unknown; valid: {_choices(valid)}", key)
-    sensor, units = obj["sensor"], obj["units"]
+    return t, obj["sensor"], obj["units"]
+
+
+def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> SkeletonFrame:
+    """Validate one ``skel/1`` frame (raw bytes, a str, or an already-decoded dict) and return
+    it as a :class:`SkeletonFrame` (joint arrays read-only, in the frame's own units and
+    frame). Raises :class:`FrameError` on anything outside the contract (including an
+    implausible body size, see the module docstring)."""
+    obj = data if isinstance(data, dict) else _decode(data, max_bytes)
+    t, sensor, units = _check_top(obj)
     count = JOINT_COUNTS[sensor]
     limit = MAX_COORD_M / UNIT_SCALE_TO_M[units]
 
@@ -253,8 +296,43 @@ def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> S
             raise FrameError("duplicate_body", f"{where}.id {bid} appears twice in this frame (ids must be unique)", f"{where}.id")
         seen.add(bid)
         xyz, state = _parse_joints(b["joints"], count, limit, where)
+        height = body_height_m(xyz, state, sensor, units)
+        if height is not None and not MIN_BODY_HEIGHT_M <= height <= MAX_BODY_HEIGHT_M:
+            hint = " (metres sent as units 'mm'?)" if height < MIN_BODY_HEIGHT_M and units == "mm" else ""
+            raise FrameError(
+                "body_size",
+                f"{where} (id {bid}) is {height:.3g} m tall judging by its tracked limb bones; a person is "
+                f"{MIN_BODY_HEIGHT_M:g}-{MAX_BODY_HEIGHT_M:g} m{hint}",
+                where,
+            )
         bodies.append(Body(id=int(bid), joints=xyz, state=state))
     return SkeletonFrame(t_s=t, sensor=sensor, units=units, frame=obj["frame"], bodies=tuple(bodies))
+
+
+def _size_bones():
+    out = {}
+    for sensor, m in SENSOR_MAPS.items():
+        sel = [(a, b, STATURE_FRACTIONS[c]) for (a, b), c in zip(m.bones, m.limbs) if c in STATURE_FRACTIONS]
+        out[sensor] = (np.array([a for a, _, _ in sel]), np.array([b for _, b, _ in sel]), np.array([f for _, _, f in sel]))
+    return out
+
+
+_SIZE_BONES = _size_bones()  # sensor -> (parent idx, child idx, stature fraction) of the long limb bones
+
+
+def body_height_m(joints, state, sensor: str, units: str = "m") -> float | None:
+    """A body's stature [m] estimated from its tracked long limb bones (module docstring):
+    the median of ``length / STATURE_FRACTIONS[limb]`` over the upper arms, forearms, thighs
+    and shanks whose both ends are tracked (state 2); None when fewer than
+    :data:`MIN_SIZE_BONES` are (not enough to judge). ``joints`` (J, 3) in ``units``."""
+    ia, ib, frac = _SIZE_BONES[sensor]
+    st = np.asarray(state)
+    ok = (st[ia] == 2) & (st[ib] == 2)
+    if int(np.count_nonzero(ok)) < MIN_SIZE_BONES:
+        return None
+    p = np.asarray(joints, dtype=float)
+    lengths = np.linalg.norm(p[ia[ok]] - p[ib[ok]], axis=1) * UNIT_SCALE_TO_M[units]
+    return float(np.median(lengths / frac[ok]))
 
 
 def frame_to_bytes(frame: SkeletonFrame) -> bytes:
@@ -310,20 +388,26 @@ class RejectCounter:
         self.accept()
         return frame
 
-    def accept(self) -> None:
-        with self._lock:
-            self._accepted += 1
-
-    def reject(self, error: FrameError | str, message: str | None = None) -> None:
-        """Count one reject: a FrameError, or a reason string (any short code) and a message."""
+    def reject(self, error: FrameError | str, message: str | None = None, *, n: int = 1, remember: bool = True) -> None:
+        """Count ``n`` rejects (default one): a FrameError, or a reason string (any short code,
+        e.g. one of :data:`DROP_REASONS`) and a message. ``remember=False`` counts without
+        replacing the last error shown (for high-volume drops such as ``superseded``, which
+        would otherwise hide the last real error)."""
+        if n <= 0:
+            return
         if isinstance(error, FrameError):
             reason, msg = error.reason, str(error) if message is None else message
         else:
             reason, msg = str(error), message or str(error)
-        now = self._clock()
+        now = self._clock() if remember else None
         with self._lock:
-            self._by_reason[reason] = self._by_reason.get(reason, 0) + 1
-            self._last = (reason, msg, now)
+            self._by_reason[reason] = self._by_reason.get(reason, 0) + n
+            if remember:
+                self._last = (reason, msg, now)
+
+    def accept(self, n: int = 1) -> None:
+        with self._lock:
+            self._accepted += n
 
     @property
     def total(self) -> int:
@@ -349,3 +433,26 @@ class RejectCounter:
             self._accepted = 0
             self._by_reason.clear()
             self._last = None
+
+
+def merge_reject_json(*parts: dict) -> dict:
+    """Sum several :meth:`RejectStats.to_json` dicts (e.g. the loop process's counter and the
+    server process's, where the sources count): ``accepted``, ``rejected`` and ``by_reason``
+    add up; ``last_*`` come from the part with the latest ``last_time_s``. Missing keys count
+    as zero / None, so a partial dict (``{"by_reason": {"queue_full": 3}}``) can be merged in."""
+    accepted = rejected = 0
+    by_reason: dict[str, int] = {}
+    last = {"last_reason": None, "last_message": None, "last_time_s": None}
+    for p in parts:
+        if not p:
+            continue
+        br = p.get("by_reason") or {}
+        accepted += int(p.get("accepted", 0) or 0)
+        rejected += int(p.get("rejected", sum(br.values())) or 0)
+        for k, v in br.items():
+            by_reason[k] = by_reason.get(k, 0) + int(v)
+        if p.get("last_reason") is not None:
+            t = p.get("last_time_s")
+            if last["last_reason"] is None or (t is not None and (last["last_time_s"] is None or t >= last["last_time_s"])):
+                last = {k: p.get(k) for k in last}
+    return {"accepted": accepted, "rejected": rejected, "by_reason": by_reason, **last}

@@ -24,24 +24,64 @@ is logged and counted in the source's ``sink_errors``, and the loop goes on.
 * :class:`FileSource` -- an NDJSON file of ``skel/1`` frames replayed at the pace of their
   ``t`` stamps (or as fast as possible), optionally looped.
 * :class:`ApiSource` -- ``push(body)`` for ``POST /api/skeleton``.
-* :func:`make_source` -- the CLI specs ``file:PATH``, ``udp:HOST:PORT``, ``osc:HOST:PORT``,
-  ``sim:NAME`` (None: the engine drives simulated scenarios itself).
+* :func:`make_source` -- the CLI specs ``file:PATH``, ``udp:HOST:PORT[?allow=IP,...]``,
+  ``osc:HOST:PORT[?allow=IP,...]``, ``sim:NAME`` (None: the engine drives simulated scenarios
+  itself).
+
+Bounded intake (the network sources, :class:`UdpSource` and :class:`OscSource`): a sender can
+flood the port, but the sink never sees more than ``max_rate_hz`` frames per second per
+*stream* (a stream = one sender address and sensor for UDP; one sensor and body set for OSC),
+and every datagram that is not delivered is counted in the reject counter by reason:
+
+1. the receiving thread drains the socket in non-blocking batches (``recvfrom_into``; Python
+   has no ``recvmmsg``) and does the cheap checks first: the sender allow-list
+   (``not_allowed``), the size (``oversized``), then token buckets -- ``max_datagram_hz`` per
+   sender and ``max_total_hz`` for all senders together, a large datagram costing more
+   (``rate``: dropped before decoding, so a flood costs ~2 us per datagram and the decoding
+   work is bounded whatever arrives); then the full validation,
+   :func:`~app.skeleton.format.parse_frame` (~50 us; the parse reasons, ``body_size``);
+2. the frame's ``t`` must be newer than the stream's last accepted one (and than the one
+   waiting in its slot): ``duplicate_t`` / ``out_of_order``; a stream silent for
+   ``forget_after_s`` (1 s) is forgotten, so a restarted sender whose clock began again is
+   accepted;
+3. the newest valid frame waits in its stream's slot (one slot per stream: latest-frame-wins;
+   a frame replaced there is ``superseded``);
+4. after each batch, the slots whose stream was last delivered at least ``1 / max_rate_hz``
+   ago are handed to the sink (``rejects.accept()``); the others wait for their turn (the
+   thread wakes up for it). A first frame after a quiet spell is delivered at once, so a
+   30 Hz Kinect sees no added latency with the default 120 Hz.
+
+So per datagram: ``datagrams == accepted + rejects.total + pending`` (``pending``: frames in
+slots). At most :data:`MAX_STREAMS` streams are held (a new one beyond that, while all are
+busy, is dropped as ``senders``). :class:`FileSource` and :class:`ApiSource` check the ``t``
+order too (per sensor) but are not rate limited (a file replays at its own pace; the API has
+its own bounds).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import logging
 import math
+import selectors
 import socket
 import threading
 import time
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
 
 from app.errors import ParamError
-from app.skeleton.format import MAX_BODIES, MAX_DATAGRAM_BYTES, MAX_FRAME_BYTES, FrameError, RejectCounter, parse_frame
+from app.skeleton.format import (
+    MAX_BODIES,
+    MAX_DATAGRAM_BYTES,
+    MAX_FRAME_BYTES,
+    FrameError,
+    RejectCounter,
+    parse_frame,
+)
 from app.skeleton.frame import INFERRED, NOT_TRACKED, SCHEMA, TRACKED, UNITS, SkeletonFrame
 from app.skeleton.joints import SENSOR_MAPS
 
@@ -49,7 +89,19 @@ log = logging.getLogger(__name__)
 
 UDP_BUFFER_BYTES = 65535 + 1  # one more than any UDP payload: a full buffer means "too big"
 OSC_STATES = {"Tracked": TRACKED, "Inferred": INFERRED, "NotTracked": NOT_TRACKED}
-SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT", "osc:HOST:PORT", "sim:NAME")
+SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT[?allow=IP,...]", "osc:HOST:PORT[?allow=IP,...]", "sim:NAME")
+
+DEFAULT_MAX_RATE_HZ = 120.0  # frames per second per stream handed to the sink (Kinect: 30)
+DEFAULT_UDP_DATAGRAM_HZ = 1000.0  # skel/1 datagrams per second per sender before decoding
+DEFAULT_UDP_TOTAL_HZ = 4000.0  # ... and for all senders together (bounds the decoding CPU: ~20 % of a core)
+DEFAULT_OSC_DATAGRAM_HZ = 20000.0  # OSC: one message per joint, 6 bodies x 27 x 30 Hz ~ 4900/s
+DEFAULT_OSC_TOTAL_HZ = 40000.0
+FORGET_AFTER_S = 1.0  # a stream silent this long is forgotten (its t order starts again)
+MAX_STREAMS = 64  # streams (sender+sensor) held at once
+MAX_SENDERS = 1024  # token buckets held at once (beyond: one shared bucket)
+DRAIN_BATCH = 256  # datagrams read per batch before the slots are delivered
+BUCKET_BURST_S = 0.05  # a sender may burst this many seconds' worth of its datagram budget
+COST_BYTES = 4096  # a datagram costs 1 + len // COST_BYTES tokens (decoding is ~linear in size)
 
 
 # ------------------------------------------------------------------------------ shared
@@ -89,6 +141,227 @@ class _Delivering:
                 "last_received_s": self.last_received_s}
 
 
+class _Stream:
+    __slots__ = ("last_t", "last_delivered_s", "last_seen_s", "pending")
+
+    def __init__(self):
+        self.last_t: float | None = None  # t of the last frame accepted (delivered)
+        self.last_delivered_s = -math.inf
+        self.last_seen_s = -math.inf
+        self.pending: tuple | None = None  # (t, payload, received_s)
+
+
+class Intake:
+    """Latest-frame-wins slots, one per stream key, delivered at most ``max_rate_hz`` per
+    stream, with the per-stream ``t`` order check (module docstring). Single-threaded: the
+    source's receiving thread calls :meth:`offer` per frame and :meth:`deliver_due` after
+    each batch; ``deliver(frame, received_s)`` is the source's counted sink call.
+
+    Payloads are validated frames (or, for tests, anything the ``deliver`` callable takes).
+    ``max_rate_hz`` None or 0: no rate limit (every slot is due at once). ``clock``: the
+    receiver's clock: the ``now`` / ``received_s`` arguments are all on it."""
+
+    def __init__(self, deliver, rejects: RejectCounter, *, max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
+                 forget_after_s: float = FORGET_AFTER_S, max_streams: int = MAX_STREAMS):
+        self._deliver = deliver
+        self._rejects = rejects
+        self.max_rate_hz = _check_rate("max_rate_hz", max_rate_hz)
+        self.interval_s = 1.0 / self.max_rate_hz if self.max_rate_hz else 0.0
+        self.forget_after_s = float(forget_after_s)
+        self.max_streams = int(max_streams)
+        self._streams: dict = {}
+        self._waiting: dict = {}  # key -> stream, the streams with a pending frame (insertion order)
+        self.offered = 0
+        self.superseded = 0
+        self.delivered = 0
+
+    @property
+    def pending(self) -> int:
+        return len(self._waiting)
+
+    def _stream(self, key, now: float) -> _Stream | None:
+        st = self._streams.get(key)
+        if st is not None:
+            if st.pending is None and now - st.last_seen_s > self.forget_after_s:
+                st.last_t = None  # silent for a while: a restarted sender may begin its clock again
+            return st
+        if len(self._streams) >= self.max_streams:
+            for k in [k for k, v in self._streams.items() if v.pending is None and now - v.last_seen_s > self.forget_after_s]:
+                del self._streams[k]
+            if len(self._streams) >= self.max_streams:
+                return None
+        st = self._streams[key] = _Stream()
+        return st
+
+    def order_error(self, key, t: float, now: float) -> FrameError | None:
+        """The ``duplicate_t`` / ``out_of_order`` error for a frame of stream ``key`` at ``t``,
+        or None if ``t`` is newer than both the last accepted and the pending frame."""
+        st = self._streams.get(key)
+        if st is None:
+            return None
+        if st.pending is None and now - st.last_seen_s > self.forget_after_s:
+            return None
+        ref = st.pending[0] if st.pending is not None else st.last_t
+        if ref is None or t > ref:
+            return None
+        what = "waiting" if st.pending is not None else "last accepted"
+        if t == ref:
+            return FrameError("duplicate_t", f"t = {t!r} repeats the {what} frame's t from the same sender and sensor", "t")
+        return FrameError("out_of_order", f"t = {t!r} is older than the {what} frame's t = {ref!r} from the same "
+                                          "sender and sensor (reordered or replayed datagram)", "t")
+
+    def offer(self, key, t: float, payload, received_s: float) -> bool:
+        """Put a frame of stream ``key`` in its slot (replacing -- and counting as superseded --
+        the one waiting there). False (and counted) if refused: ``t`` not newer, or the stream
+        table is full (``senders``)."""
+        self.offered += 1
+        err = self.order_error(key, t, received_s)
+        if err is not None:
+            self._rejects.reject(err)
+            return False
+        st = self._stream(key, received_s)
+        if st is None:
+            self._rejects.reject("senders", f"more than {self.max_streams} sender streams at once; frame dropped")
+            return False
+        if st.pending is not None:
+            self.superseded += 1
+            self._rejects.reject("superseded", remember=False)
+        st.pending = (t, payload, received_s)
+        st.last_seen_s = received_s
+        self._waiting[key] = st
+        return True
+
+    def next_due(self) -> float | None:
+        """When the earliest waiting slot may be delivered (on the receiver's clock), or None."""
+        if not self._waiting:
+            return None
+        return min(st.last_delivered_s for st in self._waiting.values()) + self.interval_s
+
+    def deliver_due(self, now: float, force: bool = False) -> int:
+        """Deliver every waiting slot whose stream is due (all of them if
+        ``force``); returns how many were delivered."""
+        n = 0
+        if not self._waiting:
+            return 0
+        for key in list(self._waiting):
+            st = self._waiting[key]
+            if not force and now - st.last_delivered_s < self.interval_s:
+                continue
+            del self._waiting[key]
+            t, payload, received_s = st.pending
+            st.pending = None
+            st.last_t = t
+            st.last_delivered_s = now
+            self.delivered += 1
+            n += 1
+            self._deliver(payload, received_s)
+        return n
+
+    def stats(self) -> dict:
+        return {"max_rate_hz": self.max_rate_hz, "streams": len(self._streams), "pending": self.pending,
+                "offered": self.offered, "superseded": self.superseded, "delivered": self.delivered}
+
+
+class _Buckets:
+    """Per-sender token buckets (``rate_hz`` tokens per second each) in front of one shared by
+    all senders (``total_hz``); at most ``BUCKET_BURST_S`` seconds' worth banked. A datagram
+    passes if its sender's bucket and then the shared one have ``cost`` tokens."""
+
+    def __init__(self, rate_hz: float | None, total_hz: float | None = None):
+        self.rate_hz = _check_rate("max_datagram_hz", rate_hz)
+        self.total_hz = _check_rate("max_total_hz", total_hz)
+        self._b: dict = {}
+        self._all = [max(4.0, (self.total_hz or 0.0) * BUCKET_BURST_S), -math.inf]
+
+    def take(self, sender, cost: float, now: float) -> bool:
+        if self.rate_hz and not self._take_sender(sender, cost, now):
+            return False
+        if self.total_hz:
+            return self._take(self._all, self.total_hz, cost, now)
+        return True
+
+    @staticmethod
+    def _take(b: list, rate: float, cost: float, now: float) -> bool:
+        burst = max(4.0, rate * BUCKET_BURST_S)
+        tokens = min(burst, b[0] + max(0.0, now - b[1]) * rate)
+        b[1] = now
+        if tokens < cost:
+            b[0] = tokens
+            return False
+        b[0] = tokens - cost
+        return True
+
+    def _take_sender(self, sender, cost: float, now: float) -> bool:
+        b = self._b.get(sender)
+        if b is None:
+            if len(self._b) >= MAX_SENDERS:
+                for k in [k for k, v in self._b.items() if now - v[1] > 1.0]:
+                    del self._b[k]
+                if len(self._b) >= MAX_SENDERS:
+                    sender = "*"  # a shared bucket for everyone beyond the table
+            b = self._b.get(sender)
+            if b is None:
+                b = self._b[sender] = [max(4.0, self.rate_hz * BUCKET_BURST_S), now]
+        return self._take(b, self.rate_hz, cost, now)
+
+    def describe(self) -> str:
+        return f"{self.rate_hz or 'unlimited'} per sender, {self.total_hz or 'unlimited'} in all"
+
+
+def _check_rate(name: str, v) -> float | None:
+    if v is None or v == 0:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 < v <= 1e6):
+        raise ParamError(name, f"must be a rate in (0, 1e6] per second, or None / 0 for no limit, got {v!r}")
+    return float(v)
+
+
+class AllowList:
+    """Sender IP addresses / networks (``10.0.0.5``, ``10.0.0.0/24``, ``::1``); IPv4-mapped IPv6
+    senders (``::ffff:10.0.0.5``) match their IPv4 form. Decisions are cached per address."""
+
+    def __init__(self, items):
+        if isinstance(items, str):
+            items = [items]
+        nets = []
+        for it in items:
+            it = str(it).strip()
+            if not it:
+                continue
+            try:
+                nets.append(ipaddress.ip_network(it.strip("[]"), strict=False))
+            except ValueError:
+                raise ParamError("allow", f"{it[:60]!r} is not an IP address or network (e.g. 10.0.0.5, 10.0.0.0/24, ::1)") from None
+        if not nets:
+            raise ParamError("allow", "the allow-list is empty (give at least one IP address)")
+        self.networks = tuple(nets)
+        self._cache: dict[str, bool] = {}
+
+    def __call__(self, host: str) -> bool:
+        ok = self._cache.get(host)
+        if ok is None:
+            try:
+                ip = ipaddress.ip_address(host.split("%", 1)[0])
+            except ValueError:
+                ok = False
+            else:
+                if ip.version == 6 and ip.ipv4_mapped is not None:
+                    ip = ip.ipv4_mapped
+                ok = any(ip in n for n in self.networks)
+            if len(self._cache) < 4096:
+                self._cache[host] = ok
+        return ok
+
+    def __repr__(self) -> str:
+        return ",".join(str(n) for n in self.networks)
+
+
+def _allow_list(allow) -> AllowList | None:
+    if allow is None or isinstance(allow, AllowList):
+        return allow
+    return AllowList(allow)
+
+
 def _bind_udp(host: str, port: int) -> socket.socket:
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
@@ -112,22 +385,35 @@ def _check_port(port) -> int:
 
 # ------------------------------------------------------------------------------ UDP
 class UdpSource(_Delivering):
-    """A daemon thread reading one ``skel/1`` JSON frame per datagram on ``host:port``.
+    """A daemon thread reading one ``skel/1`` JSON frame per datagram on ``host:port``, through
+    the bounded intake of the module docstring.
 
     ``port`` 0 binds a free port; the bound one is ``.port``. Datagrams are read into a
     65536-byte buffer: one that fills it is ``oversized`` (no UDP payload can be that long, so
     a full buffer means the kernel truncated it); anything longer than
     :data:`MAX_DATAGRAM_BYTES` (65507, the IPv4 limit; IPv6 allows up to 65527) is
-    ``oversized`` via :func:`parse_frame`. The socket has a ``poll_s`` timeout so
-    :meth:`stop` returns within ~poll_s."""
+    ``oversized`` via :func:`parse_frame`. ``allow``: sender IPs / networks (others are
+    ``not_allowed``); ``max_rate_hz``: frames per second per stream handed to the sink (None:
+    no limit); ``max_datagram_hz`` / ``max_total_hz``: datagram budgets per sender / for all
+    senders, before decoding (None: no limit); ``clock``: the receiver's clock (``received_s`` and the rate limit; tests inject
+    one). The thread waits at most ``poll_s`` at a time, so :meth:`stop` returns within
+    ~poll_s."""
 
     kind = "udp"
 
-    def __init__(self, host: str, port: int, sink, rejects: RejectCounter | None = None, *, poll_s: float = 0.1):
+    def __init__(self, host: str, port: int, sink, rejects: RejectCounter | None = None, *, poll_s: float = 0.1,
+                 allow=None, max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
+                 max_datagram_hz: float | None = DEFAULT_UDP_DATAGRAM_HZ, max_total_hz: float | None = DEFAULT_UDP_TOTAL_HZ,
+                 clock=time.monotonic):
         super().__init__(sink, rejects)
         self.host = host
+        self.allow = _allow_list(allow)
+        self._clock = clock
+        self._poll_s = float(poll_s)
+        self.intake = Intake(self._deliver, self.rejects, max_rate_hz=max_rate_hz)
+        self._buckets = _Buckets(max_datagram_hz, max_total_hz)
         self._sock = _bind_udp(host, _check_port(port))
-        self._sock.settimeout(poll_s)
+        self._sock.setblocking(False)
         self.port = self._sock.getsockname()[1]
         self.datagrams = 0
         self._stop = threading.Event()
@@ -153,35 +439,78 @@ class UdpSource(_Delivering):
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def stats(self) -> dict:
+        return {**super().stats(), "datagrams": self.datagrams, "allow": None if self.allow is None else repr(self.allow),
+                "intake": self.intake.stats()}
+
     def _run(self) -> None:
         buf = bytearray(UDP_BUFFER_BYTES)
         view = memoryview(buf)
-        while not self._stop.is_set():
+        sel = selectors.DefaultSelector()
+        try:
+            sel.register(self._sock, selectors.EVENT_READ)
+        except (OSError, ValueError):
+            return
+        try:
+            while not self._stop.is_set():
+                timeout = self._poll_s
+                due = self.intake.next_due()
+                if due is not None:
+                    timeout = min(timeout, max(0.0, due - self._clock()))
+                try:
+                    ready = sel.select(timeout)
+                except (OSError, ValueError):
+                    if self._stop.is_set():
+                        break
+                    raise
+                if ready:
+                    self._drain(buf, view)
+                try:
+                    self.intake.deliver_due(self._clock())
+                except Exception as exc:  # noqa: BLE001  (never die on input)
+                    log.exception("udp source: unexpected error delivering a frame")
+                    self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+        finally:
+            sel.close()
+
+    def _drain(self, buf, view) -> None:
+        """Read up to DRAIN_BATCH waiting datagrams (non-blocking) and offer each to the intake."""
+        for _ in range(DRAIN_BATCH):
             try:
-                n, _addr = self._sock.recvfrom_into(buf, UDP_BUFFER_BYTES)
-            except socket.timeout:
-                continue
+                n, addr = self._sock.recvfrom_into(buf, UDP_BUFFER_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
             except OSError as exc:
                 if self._stop.is_set():
-                    break
+                    return
                 self._reject("io", f"udp recvfrom failed: {exc}")
                 self._stop.wait(0.05)  # e.g. ICMP errors on some systems: do not spin
-                continue
-            received = time.monotonic()
+                return
             try:
-                self.datagrams += 1
-                if n >= UDP_BUFFER_BYTES:
-                    self._reject("oversized", f"datagram of more than {UDP_BUFFER_BYTES - 1} bytes (truncated by the kernel)")
-                    continue
-                try:
-                    frame = parse_frame(bytes(view[:n]), max_bytes=MAX_DATAGRAM_BYTES)
-                except FrameError as exc:
-                    self._reject(exc)
-                    continue
-                self._deliver(frame, received)
+                self._on_datagram(view, n, addr, self._clock())
             except Exception as exc:  # noqa: BLE001  (never die on input)
                 log.exception("udp source: unexpected error on a datagram")
                 self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+
+    def _on_datagram(self, view, n: int, addr, now: float) -> None:
+        self.datagrams += 1
+        host = addr[0]
+        if self.allow is not None and not self.allow(host):
+            self._reject("not_allowed", f"datagram from {host}:{addr[1]}, which is not in the allow-list {self.allow!r}")
+            return
+        if n >= UDP_BUFFER_BYTES:
+            self._reject("oversized", f"datagram of more than {UDP_BUFFER_BYTES - 1} bytes (truncated by the kernel)")
+            return
+        if not self._buckets.take((host, addr[1]), 1 + n // COST_BYTES, now):
+            self.rejects.reject("rate", f"datagram from {host}:{addr[1]} beyond the budget "
+                                        f"({self._buckets.describe()} datagrams/s)", remember=False)
+            return
+        try:
+            frame = parse_frame(bytes(view[:n]), max_bytes=MAX_DATAGRAM_BYTES)
+        except FrameError as exc:
+            self._reject(exc)
+            return
+        self.intake.offer((host, addr[1], frame.sensor), frame.t_s, frame, now)
 
 
 # ------------------------------------------------------------------------------ OSC
@@ -197,6 +526,15 @@ def _osc_server_class():
             super().__init__(address, dispatcher)
 
         def verify_request(self, request, client_address) -> bool:
+            owner = self._owner
+            if owner.allow is not None and not owner.allow(client_address[0]):
+                owner._reject("not_allowed", f"OSC datagram from {client_address[0]}:{client_address[1]}, which is not "
+                                             f"in the allow-list {owner.allow!r}")
+                return False
+            if not owner._buckets.take(client_address[:2], 1 + len(request[0]) // COST_BYTES, time.monotonic()):
+                owner.rejects.reject("rate", f"OSC datagram from {client_address[0]} beyond the budget "
+                                             f"({owner._buckets.describe()} datagrams/s)", remember=False)
+                return False
             ok = super().verify_request(request, client_address)
             if not ok:
                 self._owner._reject("osc_parse", f"datagram of {len(request[0])} bytes is not an OSC message or bundle")
@@ -240,15 +578,24 @@ class OscSource(_Delivering):
     -- what a consumer that replaces its body set on each frame needs -- for up to
     ~max(group_s, poll_s) of extra latency. With 0 (the default) each body is its own frame.
     ``sensor`` picks the joint map (kinect_v2 names by default; kinect_v1 and azure_kinect use
-    the names of :mod:`app.skeleton.joints`)."""
+    the names of :mod:`app.skeleton.joints`).
+
+    Bounded intake (module docstring): ``allow`` (sender IPs, others ``not_allowed``),
+    ``max_datagram_hz`` per sender (``rate``), and assembled frames go through latest-wins
+    slots keyed by (sensor, body ids), delivered at most ``max_rate_hz`` per key."""
 
     kind = "osc"
 
     def __init__(self, host: str, port: int, sink, rejects: RejectCounter | None = None, sensor: str = "kinect_v2",
-                 *, timeout_s: float = 0.04, units: str = "m", poll_s: float = 0.01, group_s: float = 0.0):
+                 *, timeout_s: float = 0.04, units: str = "m", poll_s: float = 0.01, group_s: float = 0.0,
+                 allow=None, max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
+                 max_datagram_hz: float | None = DEFAULT_OSC_DATAGRAM_HZ, max_total_hz: float | None = DEFAULT_OSC_TOTAL_HZ):
         from pythonosc.dispatcher import Dispatcher
 
         super().__init__(sink, rejects)
+        self.allow = _allow_list(allow)
+        self._buckets = _Buckets(max_datagram_hz, max_total_hz)
+        self.intake = Intake(self._deliver, self.rejects, max_rate_hz=max_rate_hz)
         if sensor not in SENSOR_MAPS:
             raise ParamError("sensor", f"unknown sensor {sensor!r}; choose one of {', '.join(SENSOR_MAPS)}")
         if units not in UNITS:
@@ -387,6 +734,7 @@ class OscSource(_Delivering):
                 self._complete(bid)
             if self._ready and now - self._ready_s >= self.group_s:
                 self._emit_ready()
+            self.intake.deliver_due(time.monotonic())
         except Exception as exc:  # noqa: BLE001
             log.exception("osc source: flush failed")
             self._reject("internal", f"unexpected {type(exc).__name__} while flushing: {exc}")
@@ -421,7 +769,9 @@ class OscSource(_Delivering):
         except FrameError as exc:
             self._reject(exc)
             return
-        self._deliver(frame, time.monotonic())
+        now = time.monotonic()
+        if self.intake.offer((self.sensor, tuple(sorted(bodies))), frame.t_s, frame, now):
+            self.intake.deliver_due(now)
 
 
 # ------------------------------------------------------------------------------ file
@@ -429,8 +779,9 @@ class FileSource(_Delivering):
     """Replays an NDJSON file of ``skel/1`` frames (one per line; blank lines and lines starting
     with ``#`` skipped) in a daemon thread.
 
-    ``realtime``: frame k is delivered ``(t_k - t_0) / speed`` seconds after the first (frames
-    whose ``t`` goes backwards are delivered at once); otherwise as fast as possible. ``loop``:
+    ``realtime``: frame k is delivered ``(t_k - t_0) / speed`` seconds after the first;
+    otherwise as fast as possible. A frame whose ``t`` is not newer than the last accepted one
+    of its sensor is refused (``duplicate_t`` / ``out_of_order``, counted with its line). ``loop``:
     start again at the end; pass n's stamps are shifted by n x (file duration + one mean frame
     period) so ``t`` keeps increasing (the frame's ``t_s`` is the only field changed). Invalid
     lines are counted (message ``NAME:LINE: ...``) and skipped; a line longer than
@@ -456,6 +807,7 @@ class FileSource(_Delivering):
         self.done = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._order = Intake(self._deliver, self.rejects, max_rate_hz=None, forget_after_s=math.inf)
 
     def start(self) -> "FileSource":
         if self._thread is None:
@@ -538,13 +890,18 @@ class FileSource(_Delivering):
                     last_t = t_file
                     if offset:
                         frame = dataclasses.replace(frame, t_s=t_file + offset)
+                    err = self._order.order_error(frame.sensor, frame.t_s, 0.0)
+                    if err is not None:
+                        self._reject(err.reason, f"{where}: {err}")
+                        continue
                     if self.realtime:
                         if wall0 is None:
                             wall0, t_ref = time.monotonic(), frame.t_s
                         delay = wall0 + (frame.t_s - t_ref) / self.speed - time.monotonic()
                         if delay > 0 and self._stop.wait(delay):
                             return
-                    self._deliver(frame, time.monotonic())
+                    self._order.offer(frame.sensor, frame.t_s, frame, 0.0)
+                    self._order.deliver_due(0.0, force=True)
             self.passes += 1
             if not self.loop or valid == 0:
                 return
@@ -556,13 +913,17 @@ class FileSource(_Delivering):
 class ApiSource(_Delivering):
     """Frames pushed by the HTTP API (``POST /api/skeleton``): :meth:`push` validates, counts
     and delivers in the caller's thread, and raises :class:`FrameError` (after counting it) on
-    a bad body. An exception raised by the sink propagates to the caller."""
+    a bad body (also ``duplicate_t`` / ``out_of_order``: ``t`` not newer than the last accepted
+    frame of the same sensor, forgotten after :data:`FORGET_AFTER_S` of silence). An exception
+    raised by the sink propagates to the caller."""
 
     kind = "api"
 
     def __init__(self, sink, rejects: RejectCounter | None = None, max_bytes: int = MAX_FRAME_BYTES):
         super().__init__(sink, rejects)
         self.max_bytes = int(max_bytes)
+        self._order = Intake(self._deliver, self.rejects, max_rate_hz=None)
+        self._order_lock = threading.Lock()  # push() may be called from several server threads
 
     def start(self) -> "ApiSource":
         return self
@@ -579,6 +940,14 @@ class ApiSource(_Delivering):
         except FrameError as exc:
             self._reject(exc)
             raise
+        with self._order_lock:
+            err = self._order.order_error(frame.sensor, frame.t_s, received)
+            if err is not None:
+                self._reject(err)
+                raise err
+            st = self._order._stream(frame.sensor, received)
+            if st is not None:
+                st.last_t, st.last_seen_s = frame.t_s, received
         self.rejects.accept()
         self.frames += 1
         self.last_received_s = received
@@ -611,18 +980,43 @@ def _spec_error(spec, why: str) -> ParamError:
 
 _KW = {
     "file": ("realtime", "loop", "speed"),
-    "udp": ("poll_s",),
-    "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s"),
+    "udp": ("poll_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz", "clock"),
+    "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz"),
     "sim": (),
 }
+_QUERY = {"udp": ("allow",), "osc": ("allow",)}  # options that may be given in the spec: udp:H:P?allow=IP,IP
+
+
+def _spec_query(kind: str, rest: str, spec: str) -> tuple[str, dict]:
+    """Split ``HOST:PORT?allow=IP,IP`` into the address part and its options."""
+    addr, sep, query = rest.partition("?")
+    if not sep:
+        return rest, {}
+    if kind not in _QUERY:
+        raise _spec_error(spec, f"{kind}: takes no ?options")
+    out: dict = {}
+    for part in query.split("&"):
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        if name not in _QUERY[kind] or not eq:
+            raise _spec_error(spec, f"{kind}: unknown option {name[:20]!r} (valid: {', '.join(_QUERY[kind])}=VALUE)")
+        if name in out:
+            raise _spec_error(spec, f"{kind}: option {name!r} given twice")
+        items = [urllib.parse.unquote(v).strip() for v in value.split(",")]
+        if not any(items):
+            raise _spec_error(spec, f"{kind}: {name}= needs at least one IP address")
+        out[name] = AllowList([i for i in items if i])
+    return addr, out
 
 
 def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
     """A source (not started) for a CLI spec: ``file:PATH.ndjson`` -> :class:`FileSource`,
     ``udp:HOST:PORT`` -> :class:`UdpSource`, ``osc:HOST:PORT`` -> :class:`OscSource`,
     ``sim:NAME`` -> None (the engine drives simulated scenarios; NAME is checked). ``kw`` go to
-    the source (file: realtime, loop, speed; udp: poll_s; osc: sensor, timeout_s, units,
-    poll_s, group_s). Raises ParamError naming the valid forms."""
+    the source (file: realtime, loop, speed; udp: poll_s, allow, max_rate_hz, max_datagram_hz,
+    max_total_hz, clock; osc: sensor, timeout_s, units, poll_s, group_s, allow, max_rate_hz,
+    max_datagram_hz, max_total_hz). udp and osc take ``?allow=IP,IP/NN,...`` in the spec: datagrams from any
+    other sender are dropped (``not_allowed``). Raises ParamError naming the valid forms."""
     if not isinstance(spec, str) or ":" not in spec:
         raise _spec_error(spec, "missing KIND:")
     kind, _, rest = spec.partition(":")
@@ -641,6 +1035,11 @@ def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
         if not rest:
             raise _spec_error(spec, "file: empty path")
         return FileSource(rest, sink, rejects, **kw)
+    rest, query = _spec_query(kind, rest, spec)
+    for k in query:
+        if k in kw:
+            raise ParamError("source", f"{k} given both in the spec and as an option")
+    kw = {**kw, **query}
     host, port = _host_port(kind, rest, spec)
     if kind == "udp":
         return UdpSource(host, port, sink, rejects, **kw)
@@ -648,4 +1047,4 @@ def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
 
 
 __all__ = ["UdpSource", "OscSource", "FileSource", "ApiSource", "make_source", "SPEC_FORMS", "OSC_STATES",
-           "UDP_BUFFER_BYTES"]
+           "UDP_BUFFER_BYTES", "Intake", "AllowList", "DEFAULT_MAX_RATE_HZ"]
