@@ -213,3 +213,194 @@ def test_unlocked_browser_changes_apply(ui):
 
     asyncio.run(go())
     assert eng.params["dbar_C_m"] == target
+
+
+# ---------------------------------------------------------------------------- the HTTP API
+class ArmedDrives:
+    """What the API uses of a DriveStreamer: ``armed`` and the four actions."""
+
+    def __init__(self, armed=True):
+        self.armed = armed
+        self.calls: list[str] = []
+
+    def status(self):
+        return {"configured": True, "armed": self.armed, "state": "armed" if self.armed else "disarmed"}
+
+    def arm(self):
+        self.calls.append("arm")
+        self.armed = True
+        return self.status()
+
+    def disarm(self):
+        self.calls.append("disarm")
+        self.armed = False
+        return self.status()
+
+    def estop(self):
+        self.calls.append("estop")
+        self.armed = False
+        return self.status()
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    rec = tmp_path_factory.mktemp("recordings")
+    eng = Engine(EngineConfig(rate_hz=200, realtime=False, scenario="walkby", source="sim:walkby"))
+    drives = ArmedDrives(armed=False)
+    srv = ApiServer(create_app(eng, rec, drives=drives, arm_token=TOKEN, allow_origins=("http://ops.example:9999",)),
+                    "127.0.0.1", 0).start()
+    yield {"engine": eng, "api": srv, "drives": drives, "rec": rec, "port": srv.port}
+    srv.stop()
+
+
+def _h(port, **extra):
+    return {"Host": f"127.0.0.1:{port}", **extra}
+
+
+def test_api_refuses_a_foreign_host_dns_rebinding(api):
+    port = api["port"]
+    for host in (f"rebound.example:{port}", "127.0.0.1:1", f"localhost.evil.example:{port}"):
+        status, body = _raw_http(port, "GET", "/api/state", {"Host": host})
+        assert 400 <= status < 500, host
+        assert json.loads(body)["field"] == "host"
+    status, _ = _raw_http(port, "GET", "/api/health", {"Host": f"localhost:{port}"})
+    assert status == 200
+    status, _ = _raw_http(port, "GET", "/api/health", {"Host": f"[::1]:{port}"})
+    assert status == 200
+
+
+def test_api_refuses_a_foreign_origin(api):
+    port, eng = api["port"], api["engine"]
+    before = eng.params["sigma_thre"]
+    body = json.dumps({"sigma_thre": 0.2}).encode()
+    for origin in ("http://evil.example", "null", f"http://evil.example:{port}"):
+        status, data = _raw_http(port, "PATCH", "/api/params", _h(port, Origin=origin, **{"Content-Type": "application/json"}), body)
+        assert status == 403 and json.loads(data)["field"] == "origin", origin
+        status, _ = _raw_http(port, "GET", "/api/state", _h(port, Origin=origin))
+        assert status == 403
+    assert eng.params["sigma_thre"] == before
+    for origin in (f"http://127.0.0.1:{port}", "http://ops.example:9999"):
+        status, _ = _raw_http(port, "GET", "/api/state", _h(port, Origin=origin))
+        assert status == 200, origin
+
+
+def test_skeleton_needs_json(api):
+    port, eng = api["port"], api["engine"]
+    frame = json.dumps({"schema": "skel/1", "t": 0.0, "sensor": "kinect_v1", "units": "m", "frame": "robot",
+                        "bodies": []}).encode()
+    for ctype in ("text/plain", "application/x-www-form-urlencoded", None):
+        headers = _h(port) if ctype is None else _h(port, **{"Content-Type": ctype})
+        status, data = _raw_http(port, "POST", "/api/skeleton", headers, frame)
+        assert status == 415, ctype
+    status, _ = _raw_http(port, "POST", "/api/skeleton", _h(port, **{"Content-Type": "application/json; charset=utf-8"}), frame)
+    assert status != 415
+
+
+def test_body_bounds(api):
+    port = api["port"]
+    big = json.dumps({"action": "start", "name": "x" * (65 * 1024)}).encode()
+    status, data = _raw_http(port, "POST", "/api/recordings", _h(port, **{"Content-Type": "application/json"}), big)
+    assert status == 413 and json.loads(data)["field"] == "body"
+    status, _ = _raw_http(port, "PATCH", "/api/params", _h(port, **{"Content-Type": "application/json"}),
+                          json.dumps({"sigma_thre": 0.01, "pad": "y" * 70_000}).encode())
+    assert status == 413
+    # the skeleton has its own, larger bound: 200 kB is parsed (and refused as a frame), 2 MB is not read
+    mid = b'{"schema": "skel/1", "pad": "' + b"z" * 200_000 + b'"}'
+    status, _ = _raw_http(port, "POST", "/api/skeleton", _h(port, **{"Content-Type": "application/json"}), mid)
+    assert status == 400
+    huge = b'{"pad": "' + b"z" * 2_000_000 + b'"}'
+    status, _ = _raw_http(port, "POST", "/api/skeleton", _h(port, **{"Content-Type": "application/json"}), huge)
+    assert status == 413
+    assert not list(api["rec"].glob("*.mcap"))
+
+
+def test_chunked_body_is_bounded_too(api):
+    port = api["port"]
+
+    def chunks():
+        yield b'{"action": "start", "name": "'
+        for _ in range(100):
+            yield b"a" * 1024
+        yield b'"}'
+
+    r = httpx.post(f"http://127.0.0.1:{port}/api/recordings", content=chunks(), headers={"Content-Type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_unknown_fields_are_refused(api):
+    port, eng = api["port"], api["engine"]
+    url = f"http://127.0.0.1:{port}"
+    for path, body in (("/api/run", {"action": "pause", "junk": 1}), ("/api/recordings", {"action": "stop", "junk": "x"}),
+                       ("/api/scenario", {"name": "reach", "junk": True}), ("/api/drives", {"action": "estop", "force": 1})):
+        r = httpx.post(url + path, json=body)
+        assert r.status_code == 422 and r.json()["field"] in ("junk", "force"), (path, r.text)
+    r = httpx.patch(url + "/api/params", json={"sigma_thre": 0.02, "junk": 1})
+    assert r.status_code == 422 and eng.params["sigma_thre"] != 0.02
+
+
+def test_recording_names_with_control_characters(api):
+    url = f"http://127.0.0.1:{api['port']}"
+    for name in ("ab\n", "ab\r", "a\tb", "ab\x00", "ab\x7f"):
+        r = httpx.post(url + "/api/recordings", json={"action": "start", "name": name})
+        assert r.status_code == 422 and r.json()["field"] == "name", repr(name)
+    assert not list(api["rec"].iterdir())
+
+
+def test_step_is_bounded(api):
+    url = f"http://127.0.0.1:{api['port']}"
+    r = httpx.post(url + "/api/run", json={"action": "step", "steps": 10_001})
+    assert r.status_code == 422 and r.json()["field"] == "steps"
+    r = httpx.post(url + "/api/run", json={"action": "step", "steps": 1_000_000})
+    assert r.status_code == 422
+    spec = httpx.get(url + "/openapi.json").json()
+    run = spec["components"]["schemas"]["RunBody"]["properties"]["steps"]
+    maxima = [v for v in (run.get("maximum"), *(a.get("maximum") for a in run.get("anyOf", ()))) if v is not None]
+    assert maxima == [10_000], run
+
+
+def test_commands_that_would_move_armed_drives_are_refused(api):
+    url = f"http://127.0.0.1:{api['port']}"
+    eng, drives = api["engine"], api["drives"]
+    drives.armed = True
+    try:
+        tick, scen = eng.k, eng.scenario_name
+        task, ctrl = eng.params["task"], eng.params["controller"]
+        other_task = "hold" if task != "hold" else "triangle"
+        other_ctrl = "tj" if ctrl != "tj" else "vic"
+        for path, body, method in (("/api/run", {"action": "reset"}, "POST"), ("/api/run", {"action": "step", "steps": 5}, "POST"),
+                                   ("/api/scenario", {"name": "reach"}, "POST"), ("/api/params", {"task": other_task}, "PATCH"),
+                                   ("/api/params", {"controller": other_ctrl}, "PATCH"),
+                                   ("/api/params", {"controller": other_ctrl, "sigma_thre": 0.03}, "PATCH")):
+            r = httpx.request(method, url + path, json=body)
+            assert r.status_code == 409 and "disarm first" in r.json()["error"], (path, body, r.text)
+        assert (eng.k, eng.scenario_name, eng.params["task"], eng.params["controller"]) == (tick, scen, task, ctrl)
+        assert eng.params["sigma_thre"] != 0.03
+        # what cannot move the arm hard stays open
+        assert httpx.patch(url + "/api/params", json={"sigma_thre": 0.02}).status_code == 200
+        assert httpx.patch(url + "/api/params", json={"task": task}).status_code == 200  # unchanged: not a switch
+        assert httpx.post(url + "/api/run", json={"action": "pause"}).status_code == 200
+    finally:
+        drives.armed = False
+    assert httpx.post(url + "/api/scenario", json={"name": "reach"}).status_code == 200
+
+
+def test_arming_always_needs_the_token(api):
+    url = f"http://127.0.0.1:{api['port']}"
+    drives = api["drives"]
+    drives.calls.clear()
+    r = httpx.post(url + "/api/drives", json={"action": "arm"})
+    assert r.status_code == 401 and drives.calls == []
+    r = httpx.post(url + "/api/drives", json={"action": "arm"}, headers={"Authorization": "Bearer nope"})
+    assert r.status_code == 401 and drives.calls == []
+    assert httpx.post(url + "/api/drives", json={"action": "estop"}).status_code == 200  # stopping never waits
+    r = httpx.post(url + "/api/drives", json={"action": "arm"}, headers={"Authorization": f"Bearer {TOKEN}"})
+    assert r.status_code == 200 and drives.calls == ["estop", "arm"]
+    httpx.post(url + "/api/drives", json={"action": "disarm"})
+
+
+def test_every_route_with_a_body_documents_it(api):
+    spec = httpx.get(f"http://127.0.0.1:{api['port']}/openapi.json").json()
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            if method in ("post", "patch", "put"):
+                assert "requestBody" in op and "application/json" in op["requestBody"]["content"], (method, path)

@@ -1,15 +1,23 @@
 """HTTP API (DESIGN §5) on FastAPI: JSON in and out, OpenAPI at ``/openapi.json`` and ``/docs``.
 
-Errors are 4xx with ``{"error": message, "field": name}`` and leave the state unchanged. When the
-server is bound beyond loopback, every mutating route needs the token (``Authorization: Bearer
-TOKEN`` or ``X-Riskspace-Token: TOKEN``); it is read from ``RISKSPACE_TOKEN`` or generated and
-printed at start. Recording names cannot leave the recordings folder.
+Errors are 4xx with ``{"error": message, "field": name}`` and leave the state unchanged.
+
+* In front of every route (:class:`~app.api.security.GuardMiddleware`): ``Host`` must name this
+  server (DNS rebinding: 421), a browser's ``Origin`` must be its own (403), bodies are at most
+  64 kB (``/api/skeleton``: 1 MB; 413).
+* The token (``Authorization: Bearer TOKEN`` or ``X-Riskspace-Token: TOKEN``; ``serve`` reads it
+  from ``RISKSPACE_TOKEN`` or generates and prints it): arming the drives always needs it
+  (``arm_token``); bound beyond loopback every mutating route needs it (``token``).
+* While the drives are armed, what would move the real arm hard is refused with 409 "disarm
+  first" and changes nothing: ``run`` reset and step, ``scenario``, a new ``task`` or
+  ``controller``. ``step`` takes at most 10 000 ticks.
+* Unknown fields are refused (422); recording names are letters, digits, ``_ . -`` and cannot
+  leave the recordings folder; ``/api/skeleton`` needs ``Content-Type: application/json`` (415).
 """
 
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import re
 import socket
 import threading
@@ -21,32 +29,53 @@ import uvicorn
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app import __version__
+from app.api.security import GuardMiddleware, OriginPolicy, is_loopback  # noqa: F401 - is_loopback: cli
 from app.errors import ParamError, RiskspaceError
 from app.runtime import params as P
 from app.skeleton.format import FrameError, parse_frame
 
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # fullmatch: "$" would let a trailing newline through
+MAX_BODY = 64 * 1024
+MAX_SKELETON_BODY = 1024 * 1024
+MAX_STEPS = 10_000
+DISARM_FIRST = "the drives are armed: disarm first"
+ARMED_PARAMS = ("task", "controller")
 
 
-class ScenarioBody(BaseModel):
-    name: str = Field(description="a scenario from GET /api/scenarios")
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
 
 
-class RunBody(BaseModel):
-    action: Literal["start", "pause", "reset", "step"]
-    steps: int | None = Field(default=None, ge=1, le=1_000_000, description="ticks for action=step")
+class ScenarioBody(_Body):
+    name: str = Field(max_length=64, description="a scenario from GET /api/scenarios (refused while the drives are armed)")
 
 
-class RecordingBody(BaseModel):
+class RunBody(_Body):
+    action: Literal["start", "pause", "reset", "step"] = Field(description="reset and step are refused while the drives are armed")
+    steps: int | None = Field(default=None, ge=1, le=MAX_STEPS, description=f"ticks for action=step (1..{MAX_STEPS})")
+
+
+class RecordingBody(_Body):
     action: Literal["start", "stop"] = "start"
-    name: str | None = Field(default=None, description="file name (letters, digits, _ . -), .mcap added")
+    name: str | None = Field(default=None, max_length=69, description="file name (letters, digits, _ . -, at most 64), .mcap added")
 
 
-class DrivesBody(BaseModel):
-    action: Literal["arm", "disarm", "estop"]
+class DrivesBody(_Body):
+    action: Literal["arm", "disarm", "estop"] = Field(description="arm needs the token, always")
+
+
+PARAMS_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+    "type": "object", "title": "ParamsPatch", "description": "a flat {name: value} of GET /api/params names; unknown names: 422",
+    "additionalProperties": {"anyOf": [{"type": "number"}, {"type": "string"}, {"type": "boolean"}]}}}}}}
+SKELETON_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+    "type": "object", "title": "SkeletonFrame", "description": "one skel/1 frame (README: Feeding a live Kinect); at most 1 MB",
+    "required": ["schema", "t", "sensor", "units", "frame", "bodies"],
+    "properties": {"schema": {"const": "skel/1"}, "t": {"type": "number"},
+                   "sensor": {"enum": ["kinect_v1", "kinect_v2", "azure_kinect"]}, "units": {"enum": ["m", "mm"]},
+                   "frame": {"enum": ["camera", "robot"]}, "bodies": {"type": "array"}}}}}}}
 
 
 class ApiError(Exception):
@@ -55,18 +84,16 @@ class ApiError(Exception):
         self.status, self.message, self.field = status, message, field
 
 
-def is_loopback(host: str) -> bool:
-    if host in ("localhost",):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+def create_app(engine, recordings_dir: Path, token: str | None = None, drives=None, *, arm_token: str | None = None,
+               host: str = "127.0.0.1", allow_origins=(), allow_hosts=()):
+    """The API around one engine, behind its guard (an ASGI app).
 
-
-def create_app(engine, recordings_dir: Path, token: str | None = None, drives=None) -> FastAPI:
-    """The API around one engine. ``token`` None: no auth (loopback only)."""
+    ``token``: every mutating route needs it (None: no auth, loopback only); ``arm_token``:
+    arming needs it (defaults to ``token``; ``serve`` always sets one); ``host``: the bound
+    address, ``allow_origins``/``allow_hosts``: beyond the server's own (:mod:`app.api.security`)."""
     recordings_dir = Path(recordings_dir)
+    arm_token = arm_token if arm_token is not None else token
+    policy = OriginPolicy(host, allow_origins, allow_hosts)
     app = FastAPI(title="riskspace", version=__version__,
                   description="Risk-space virtual impedance control server: state, parameters, scenarios, skeletons, recordings, drives.")
 
@@ -82,15 +109,28 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         field = ".".join(loc) or "body"
         return JSONResponse(status_code=422, content={"error": f"{field}: {first.get('msg', 'invalid')}", "field": field})
 
-    def auth(request: Request):
-        if token is None:
-            return
+    def _token_ok(request: Request, want: str) -> bool:
         got = request.headers.get("x-riskspace-token") or ""
         bearer = request.headers.get("authorization", "")
         if bearer.lower().startswith("bearer "):
             got = got or bearer[7:].strip()
-        if not hmac.compare_digest(got.encode(), token.encode()):
+        return hmac.compare_digest(got.encode(), want.encode())
+
+    def auth(request: Request):
+        if token is not None and not _token_ok(request, token):
             raise ApiError(401, "this server is bound beyond loopback: send the token (Authorization: Bearer TOKEN)", "token")
+
+    def armed() -> bool:
+        if drives is None:
+            return False
+        try:
+            return bool(getattr(drives, "armed", False))
+        except Exception:  # noqa: BLE001 - a dead port: the interlocks disarm
+            return False
+
+    def refuse_if_armed(what: str):
+        if armed():
+            raise ApiError(409, f"{what}: {DISARM_FIRST} (it would move the real arm)", "action")
 
     def call(fn, *a, **kw):
         try:
@@ -114,12 +154,18 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
     def get_params():
         return {"values": dict(engine.params), "specs": P.describe()}
 
-    @app.patch("/api/params", dependencies=[Depends(auth)])
+    @app.patch("/api/params", dependencies=[Depends(auth)], openapi_extra=PARAMS_BODY)
     async def patch_params(request: Request):
         try:
             body = await request.json()
         except ValueError as exc:
             raise ApiError(400, f"body is not JSON: {exc}", "body") from exc
+        if not isinstance(body, dict):
+            raise ApiError(422, "body: a JSON object {name: value}", "body")
+        current = dict(engine.params)
+        moving = [k for k in ARMED_PARAMS if k in body and body[k] != current.get(k)]
+        if moving:
+            refuse_if_armed(", ".join(moving))
         values = call(engine.set_params, body)
         return {"values": values}
 
@@ -131,14 +177,20 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
 
     @app.post("/api/scenario", dependencies=[Depends(auth)])
     def scenario(body: ScenarioBody):
+        refuse_if_armed(f"scenario {body.name}")
         return call(engine.load_scenario, body.name)
 
     @app.post("/api/run", dependencies=[Depends(auth)])
     def run(body: RunBody):
+        if body.action in ("reset", "step"):
+            refuse_if_armed(body.action)
         return call(engine.run_action, body.action, body.steps)
 
-    @app.post("/api/skeleton", dependencies=[Depends(auth)])
+    @app.post("/api/skeleton", dependencies=[Depends(auth)], openapi_extra=SKELETON_BODY)
     async def skeleton(request: Request):
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype != "application/json":
+            raise ApiError(415, "Content-Type must be application/json", "content-type")
         raw = await request.body()
         try:
             frame = parse_frame(raw)
@@ -161,7 +213,7 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         name = body.name or time.strftime("run-%Y%m%d-%H%M%S")
         if name.endswith(".mcap"):
             name = name[:-5]
-        if not NAME_RE.match(name) or ".." in name:
+        if not NAME_RE.fullmatch(name) or ".." in name:
             raise ApiError(422, "name: letters, digits, '_', '.', '-' only (at most 64), no path", "name")
         recordings_dir.mkdir(parents=True, exist_ok=True)
         path = (recordings_dir / f"{name}.mcap").resolve()
@@ -182,20 +234,24 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         return drives.status()
 
     @app.post("/api/drives", dependencies=[Depends(auth)])
-    def drives_cmd(body: DrivesBody):
+    def drives_cmd(body: DrivesBody, request: Request):
+        if body.action == "arm" and arm_token is not None and not _token_ok(request, arm_token):
+            raise ApiError(401, "arming the drives needs the token printed at start (Authorization: Bearer TOKEN)", "token")
         if drives is None:
             if body.action == "arm":
                 raise ApiError(409, "no drives configured: start the server with --drives FILE.toml", "action")
             return {"configured": False, "armed": False}
         return call(getattr(drives, body.action))
 
-    return app
+    guarded = GuardMiddleware(app, policy, max_body=MAX_BODY, route_max_body={"/api/skeleton": MAX_SKELETON_BODY})
+    guarded.fastapi = app  # the FastAPI app behind the guard (routes, OpenAPI)
+    return guarded
 
 
 class ApiServer:
     """uvicorn in a daemon thread; ``port`` 0 picks a free port (read ``.port`` after start)."""
 
-    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 8000):
+    def __init__(self, app, host: str = "127.0.0.1", port: int = 8000):
         self._server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off"))
         self.host = host
         self.port = port
