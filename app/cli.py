@@ -83,11 +83,13 @@ def _cmd_serve(args) -> int:
 
     sys.setswitchinterval(2e-4)  # the drive streamer's thread gets the GIL back within 0.2 ms
     engine = _engine_from_args(args, realtime=True, process=True)
-    token = None
-    if not is_loopback(args.host):
-        token = os.environ.get("RISKSPACE_TOKEN") or secrets.token_urlsafe(18)
-        print(f"bound to {args.host} beyond loopback: mutating API calls need the token")
-        print(f"  RISKSPACE_TOKEN={token}")
+    beyond = not is_loopback(args.host)
+    token = os.environ.get("RISKSPACE_TOKEN") or secrets.token_urlsafe(18)  # arming always needs it
+    if beyond:
+        print(f"bound to {args.host} beyond loopback: every change (API and UI) and arming the drives need the token")
+    else:
+        print("arming the drives needs the token (the UI offers it to a browser on this computer)")
+    print(f"  RISKSPACE_TOKEN={token}")
     drives = None
     if args.drives:
         from app.drives.streamer import DriveStreamer
@@ -98,13 +100,16 @@ def _cmd_serve(args) -> int:
             engine.stop()
             raise
     src = _attach_source(engine, args.source)
-    api = ApiServer(create_app(engine, Path(args.recordings), token, drives), args.host, args.api_port).start()
+    allow = {"allow_origins": tuple(args.allow_origin or ()), "allow_hosts": tuple(args.allow_host or ())}
+    api = ApiServer(create_app(engine, Path(args.recordings), token if beyond else None, drives, arm_token=token,
+                               host=args.host, **allow), args.host, args.api_port).start()
     print(f"riskspace {args.source}: API {api.url}/api/state  (OpenAPI {api.url}/docs)")
     ui = None
     if not args.no_ui:
         from app.ui.app import UiServer
 
-        ui = UiServer(engine, host=args.host, port=args.ui_port, token=token, drives=drives, api_url=api.url)
+        ui = UiServer(engine, host=args.host, port=args.ui_port, token=token, drives=drives, api_url=api.url,
+                      lock_changes=beyond, **allow)
         print(f"UI http://{args.host}:{ui.port}")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -208,6 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--ui-port", type=int, default=8080, help="UI port (default %(default)s)")
     sp.add_argument("--api-port", type=int, default=8000, help="API port (default %(default)s)")
     sp.add_argument("--recordings", default="recordings", help="folder of recordings made from the UI/API (default %(default)s)")
+    sp.add_argument("--allow-origin", action="append", metavar="URL",
+                    help="a browser Origin allowed besides the server's own (e.g. https://ops.example behind a proxy); repeatable")
+    sp.add_argument("--allow-host", action="append", metavar="NAME[:PORT]",
+                    help="a Host header allowed besides localhost, 127.0.0.1, [::1] and the bound address; repeatable")
     sp.set_defaults(fn=_cmd_serve)
 
     rc = sub.add_parser("record", help="run headless and record everything needed to re-run the session (MCAP)")

@@ -404,3 +404,48 @@ def test_every_route_with_a_body_documents_it(api):
         for method, op in ops.items():
             if method in ("post", "patch", "put"):
                 assert "requestBody" in op and "application/json" in op["requestBody"]["content"], (method, path)
+
+
+def test_serve_on_loopback_still_needs_the_token_to_arm(tmp_path):
+    """``serve`` on loopback: changes are open to local scripts, arming is not; the API's guard is on."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    env = {**os.environ, "RISKSPACE_TOKEN": TOKEN}
+    proc = subprocess.Popen([sys.executable, "-m", "app", "serve", "--no-ui", "--api-port", str(port), "--source", "sim:walkby",
+                             "--recordings", str(tmp_path), "--allow-host", "robot.lan"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                if httpx.get(url + "/api/health", timeout=1).json()["loop_alive"]:
+                    break
+            except (httpx.HTTPError, KeyError):
+                pass
+            if time.monotonic() > deadline or proc.poll() is not None:
+                pytest.fail("serve did not come up")
+            time.sleep(0.3)
+        assert httpx.patch(url + "/api/params", json={"sigma_thre": 0.02}).status_code == 200  # loopback: open
+        r = httpx.post(url + "/api/drives", json={"action": "arm"})
+        assert r.status_code == 401 and r.json()["field"] == "token"
+        r = httpx.post(url + "/api/drives", json={"action": "arm"}, headers={"Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 409 and "--drives" in r.json()["error"]  # past the token: no drives configured
+        status, _ = _raw_http(port, "GET", "/api/state", {"Host": f"rebound.example:{port}"})
+        assert status == 421
+        status, _ = _raw_http(port, "GET", "/api/state", {"Host": f"robot.lan:{port}"})  # --allow-host
+        assert status == 200
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+        out = proc.stdout.read().decode(errors="replace")
+        assert f"RISKSPACE_TOKEN={TOKEN}" in out
+    finally:
+        proc.kill()
