@@ -107,10 +107,12 @@ def _thread_cpu_s(thread: threading.Thread) -> float | None:
 
 
 def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sensor: str = "kinect_v1",
-              source_kw: dict | None = None, settle_s: float = 0.3) -> dict:
+              source_kw: dict | None = None, settle_s: float = 0.3, rejects: RejectCounter | None = None) -> dict:
     """Flood a fresh loopback :class:`UdpSource` with ``rate_hz`` valid frames per second for
     ``seconds`` and report sent / received / delivered / dropped-by-reason. ``sink``: any
-    ``sink(frame, received_s)`` (default: a counter); ``source_kw``: UdpSource options."""
+    ``sink(frame, received_s)`` (default: a counter); ``source_kw``: UdpSource options;
+    ``rejects``: the counter the source counts into (e.g. an engine's ``rejects``, so the
+    drops show in its state; default a fresh one -- the figures are the flood's own either way)."""
     from app.skeleton.sources import UdpSource
 
     if not (0 < seconds <= 60 and 0 < rate_hz <= 100_000):
@@ -122,7 +124,8 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
         if sink is not None:
             sink(frame, received_s)
 
-    rc = RejectCounter()
+    rc = rejects if rejects is not None else RejectCounter()
+    before = rc.snapshot()
     src = UdpSource("127.0.0.1", 0, both, rc, **(source_kw or {})).start()
     total = int(round(seconds * rate_hz))
     # pre-serialised frames (t increasing), so the sender spends its time sending
@@ -156,7 +159,9 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
         cpu1 = _thread_cpu_s(src._thread)
         wall = time.monotonic() - t0
         src.stop()
-    snap = rc.snapshot()
+    after = rc.snapshot()
+    by_reason = {k: v - before.by_reason.get(k, 0) for k, v in after.by_reason.items() if v - before.by_reason.get(k, 0)}
+    accepted, dropped = after.accepted - before.accepted, after.rejected - before.rejected
     received = src.datagrams
     return {
         "seconds": round(send_s, 3),
@@ -167,11 +172,11 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
         "lost_in_kernel": sent - send_errors - received,  # socket buffer overflow: never reached the source
         "delivered": counting.frames,
         "delivered_hz": round(counting.frames / max(send_s, 1e-9), 1),
-        "accepted": snap.accepted,
-        "dropped": snap.rejected,
-        "dropped_by_reason": snap.by_reason,
+        "accepted": accepted,
+        "dropped": dropped,
+        "dropped_by_reason": by_reason,
         "pending": src.intake.pending,
-        "unaccounted": received - snap.accepted - snap.rejected - src.intake.pending,  # 0 by design
+        "unaccounted": received - accepted - dropped - src.intake.pending,  # 0 by design (if nothing else counts into rejects)
         "receiver_cpu_s": None if cpu0 is None or cpu1 is None else round(cpu1 - cpu0, 3),
         "receiver_cpu_ratio": None if cpu0 is None or cpu1 is None else round((cpu1 - cpu0) / wall, 3),
         "max_rate_hz": src.intake.max_rate_hz,
@@ -196,7 +201,8 @@ def compare_overruns(engine, *, seconds: float = 5.0, rate_hz: float = 10_000.0,
     q0 = loop_counts()
     time.sleep(seconds)
     q1 = loop_counts()
-    flood = run_flood(lambda f, r: engine.push_frame(f, "flood"), seconds=seconds, rate_hz=rate_hz, source_kw=source_kw)
+    flood = run_flood(lambda f, r: engine.push_frame(f, "flood"), seconds=seconds, rate_hz=rate_hz, source_kw=source_kw,
+                      rejects=getattr(engine, "rejects", None))
     time.sleep(0.1)
     q2 = loop_counts()
     quiet, flooded = ratio(q0, q1), ratio(q1, q2)

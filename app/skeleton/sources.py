@@ -3,9 +3,12 @@
 Every source delivers :class:`~app.skeleton.frame.SkeletonFrame` objects to a sink callable
 ``sink(frame, received_s)`` (``received_s`` = :func:`time.monotonic` at receipt) and counts
 what it refuses in a :class:`~app.skeleton.format.RejectCounter` (reasons: the
-:data:`~app.skeleton.format.REASONS` of :func:`~app.skeleton.format.parse_frame`, plus the
-source-level codes ``osc_parse``, ``osc_address``, ``osc_joint``, ``osc_value``, ``io`` and
-``internal``). Accepted frames are counted with ``rejects.accept()``. A thread-backed source
+:data:`~app.skeleton.format.REASONS` of :func:`~app.skeleton.format.parse_frame` --
+including ``body_size``, ``duplicate_t`` and ``out_of_order`` -- the drops of the bounded
+intake, :data:`~app.skeleton.format.DROP_REASONS` (``superseded``, ``rate``, ``not_allowed``,
+``senders``), plus the source-level codes ``osc_parse``, ``osc_address``, ``osc_joint``,
+``osc_value``, ``io`` and ``internal``). Every frame handed to the sink is counted with
+``rejects.accept()``, every datagram or frame that is not by exactly one reason. A thread-backed source
 never lets an exception escape its loop: bad input is counted, an exception raised by the sink
 is logged and counted in the source's ``sink_errors``, and the loop goes on.
 
@@ -474,43 +477,53 @@ class UdpSource(_Delivering):
             sel.close()
 
     def _drain(self, buf, view) -> None:
-        """Read up to DRAIN_BATCH waiting datagrams (non-blocking) and offer each to the intake."""
-        for _ in range(DRAIN_BATCH):
-            try:
-                n, addr = self._sock.recvfrom_into(buf, UDP_BUFFER_BYTES)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:
-                if self._stop.is_set():
+        """Read up to DRAIN_BATCH waiting datagrams (non-blocking) and offer each to the intake;
+        the ``rate`` drops of the batch are counted once at its end (the cheapest path)."""
+        over = 0
+        recv, sock, clock, on_datagram = self._sock.recvfrom_into, self._sock, self._clock, self._on_datagram
+        try:
+            for _ in range(DRAIN_BATCH):
+                try:
+                    n, addr = recv(buf, UDP_BUFFER_BYTES)
+                except (BlockingIOError, InterruptedError):
                     return
-                self._reject("io", f"udp recvfrom failed: {exc}")
-                self._stop.wait(0.05)  # e.g. ICMP errors on some systems: do not spin
-                return
-            try:
-                self._on_datagram(view, n, addr, self._clock())
-            except Exception as exc:  # noqa: BLE001  (never die on input)
-                log.exception("udp source: unexpected error on a datagram")
-                self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+                except OSError as exc:
+                    if self._stop.is_set() or sock.fileno() < 0:
+                        return
+                    self._reject("io", f"udp recvfrom failed: {exc}")
+                    self._stop.wait(0.05)  # e.g. ICMP errors on some systems: do not spin
+                    return
+                try:
+                    if not on_datagram(view, n, addr, clock()):
+                        over += 1
+                except Exception as exc:  # noqa: BLE001  (never die on input)
+                    log.exception("udp source: unexpected error on a datagram")
+                    self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+        finally:
+            if over:
+                self.rejects.reject("rate", f"datagrams beyond the budget ({self._buckets.describe()} datagrams/s)",
+                                    n=over, remember=False)
 
-    def _on_datagram(self, view, n: int, addr, now: float) -> None:
+    def _on_datagram(self, view, n: int, addr, now: float) -> bool:
+        """Check, parse and offer one datagram; False if it is over its budget (the caller
+        counts those), True otherwise (whatever became of it)."""
         self.datagrams += 1
         host = addr[0]
         if self.allow is not None and not self.allow(host):
             self._reject("not_allowed", f"datagram from {host}:{addr[1]}, which is not in the allow-list {self.allow!r}")
-            return
+            return True
         if n >= UDP_BUFFER_BYTES:
             self._reject("oversized", f"datagram of more than {UDP_BUFFER_BYTES - 1} bytes (truncated by the kernel)")
-            return
+            return True
         if not self._buckets.take((host, addr[1]), 1 + n // COST_BYTES, now):
-            self.rejects.reject("rate", f"datagram from {host}:{addr[1]} beyond the budget "
-                                        f"({self._buckets.describe()} datagrams/s)", remember=False)
-            return
+            return False
         try:
             frame = parse_frame(bytes(view[:n]), max_bytes=MAX_DATAGRAM_BYTES)
         except FrameError as exc:
             self._reject(exc)
-            return
+            return True
         self.intake.offer((host, addr[1], frame.sensor), frame.t_s, frame, now)
+        return True
 
 
 # ------------------------------------------------------------------------------ OSC
