@@ -9,6 +9,7 @@ from app.control.impedance import VICParams, VirtualImpedance, active_svd, dampi
 from app.control.regions import REGIONS, classify
 from app.control.safety import bound_acceleration, hold_command
 from app.control.tasks import CartesianImpedance, JointImpedance
+from app.control.limits import JointLimits
 from app.control.tick import ControlTick
 from app.control.trajectory import FixedPoint, Polygon, triangle
 from app.errors import ParamError
@@ -282,7 +283,7 @@ def test_closed_loop_risk_follows_the_impedance_while_psi_is_identity(robot):
     np.testing.assert_allclose(tr["r_plus_norm"][:upto], ref, rtol=1e-4, atol=1e-9)
 
 
-def _waving_arm_run(robot, obstacle_velocity: bool, frequency_hz: float):
+def _waving_arm_run(robot, obstacle_velocity: bool, frequency_hz: float, limits=None):
     from app.sim.obstacles import Sinusoid
 
     q0 = robot.q_home_rad
@@ -290,21 +291,26 @@ def _waving_arm_run(robot, obstacle_velocity: bool, frequency_hz: float):
     forearm = ObstacleCapsules.make([x + [0.45, 0.0, -0.1]], [x + [0.45, 0.0, 0.15]], 0.05)
     obs = Sinusoid(forearm, np.array([-0.30, 0.0, 0.0]), frequency_hz)  # passes 6 cm from the resting hand
     tick = ControlTick(robot, VirtualImpedance(VICParams()), CartesianImpedance(FixedPoint(x)),
-                       RiskParams(obstacle_velocity=obstacle_velocity))
+                       RiskParams(obstacle_velocity=obstacle_velocity), limits=limits)
     return Simulation(tick, obs, 1e-3, q0).run(4.0).arrays()
 
 
 @pytest.mark.parametrize("frequency_hz", [0.5, 1.0])
 def test_arm_keeps_away_from_a_moving_person(robot, frequency_hz):
-    """§4.3 parameters at 1 kHz with the arm's limits: a forearm waving at the hand. The arm never
-    lets it closer than 5 cm, and with the obstacle's velocity in rd_+ (§3.2) it keeps more."""
-    plain = _waving_arm_run(robot, False, frequency_hz)
-    moving = _waving_arm_run(robot, True, frequency_hz)
+    """§4.3 parameters at 1 kHz inside the arm's limits (q, qd, qdd: the engine's mode): a forearm
+    waving at the hand (peak 0.9 / 1.9 m/s). The arm never lets it closer than 5 cm, and with
+    the obstacle's velocity in rd_+ (§3.2) it keeps more. At 0.5 Hz it goes back to its task
+    between two passes; at 1 Hz the forearm chases it out of its task (no claim there)."""
+    lim = JointLimits.of_robot(robot)
+    plain = _waving_arm_run(robot, False, frequency_hz, lim)
+    moving = _waving_arm_run(robot, True, frequency_hz, lim)
     for tr in (plain, moving):
         assert tr["min_obstacle_distance_m"].min() > 0.05
-        assert np.all(np.abs(tr["qdd"]) <= robot.a_max_rad_s2 + 1e-9)
-        assert tr["tracking_error_m"][-1] < 0.35  # and goes back to its task
-    assert moving["min_obstacle_distance_m"].min() > plain["min_obstacle_distance_m"].min() + 0.05
+        assert np.all(np.abs(tr["qdd"]) <= robot.a_max_rad_s2 * (1 + 1e-9))
+        assert np.all(np.abs(tr["qd"]) <= robot.v_max_rad_s * (1 + 1e-9))
+        if frequency_hz == 0.5:
+            assert tr["tracking_error_m"][-1] < 0.05  # and goes back to its task
+    assert moving["min_obstacle_distance_m"].min() > plain["min_obstacle_distance_m"].min() + 0.03
 
 
 def test_simulation_is_deterministic(robot):

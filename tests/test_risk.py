@@ -251,3 +251,47 @@ def test_psi_is_continuous_monotone_and_bounded_over_sigma(preset):
     assert np.max(np.abs(np.diff(p))) < 2e-3  # continuous on this grid
     ratio = p[1:] / sig[1:]
     assert ratio.max() <= 1.5 / s_thre + 1e-9  # Psi Sigma^-1 stays finite as sigma -> 0
+
+
+def test_drift_frozen_witness_error_is_small(robot, rs):
+    """The drift is eq (11) with the witness points frozen in their link frames (paper, end of
+    §3.2), not the exact second derivative of r_+ when the witness points slide along the
+    capsules. Its size: against r_+ re-evaluated from scratch along q(t) (static obstacles), the
+    error of J qdd + c on random scenes is nonzero (sliding witnesses) but a small fraction of
+    |rdd_+| — measured here: median relative error below 5 %, and where the witness points are
+    fixed (the test above) it is zero."""
+    params = RiskParams(dbar_C_m=0.6, dbar_self_m=0.4, dbar_J_rad=1.4)
+    h = 2e-4
+    rel, abs_err = [], []
+    for seed in range(25):
+        q, qd, qdd, obs = _scene(robot, seed)
+
+        def rp(t):
+            st = rs.evaluate(robot.kinematics(q + qd * t + 0.5 * qdd * t * t, qd + qdd * t), obs, params)
+            return st
+
+        st0 = rp(0.0)
+        keep = st0.kind == KIND_OBSTACLE
+        if not keep.any():
+            continue
+        pairs = st0.pair[keep]
+
+        def f(t):
+            st = rp(t)
+            idx = {int(p): i for i, p in enumerate(st.pair)}
+            if any(int(p) not in idx for p in pairs):
+                return None
+            return np.array([st.r_plus[idx[int(p)]] for p in pairs])
+
+        fp, f0, fm = f(h), f(0.0), f(-h)
+        if fp is None or fm is None:
+            continue
+        true = (fp - 2 * f0 + fm) / h**2
+        model = (st0.J @ qdd + st0.drift)[keep]
+        err = np.abs(model - true)
+        abs_err.extend(err)
+        rel.extend(err / np.maximum(np.abs(true), 1e-3))
+    rel = np.array(rel)
+    assert rel.size > 20
+    assert np.max(abs_err) > 1e-6  # the sliding terms exist: it is not the exact Jdot qd
+    assert np.median(rel) < 0.05

@@ -15,6 +15,14 @@ away at the nominal speed v_0 once ``lambda = 1``. Our robot is driven in accele
 realised as the velocity servo ``qdd = (qd_VL - qd) / dt`` (the commanded velocity is reached in
 one tick unless the acceleration bound intervenes). Paper values: d_m = 15 cm, n = 7, v_0 = 1,
 K_x = 10, B_x = 6.3246.
+
+The closest pair is taken over *movable* robot geometry only (RobotCapsules.movable): the
+pedestal and the shoulder sphere on joint 1's axis have an identically zero distance gradient,
+so with them as the closest pair VL would do nothing (λ = 1, J⁺ = 0).
+
+Output bound (as for VIC): with joint limits the command is split into its avoidance and task
+parts — TJ: ``J^T(-k_r r_+ - b_r rd_+)`` and the null-space task; VL: ``λJ⁺(v_0 - J q̇)/dt`` and
+``(I - λJ⁺J)(q̇_task - q̇)/dt`` — and saturated with the task cut first (app.control.limits).
 """
 
 from __future__ import annotations
@@ -22,15 +30,25 @@ from __future__ import annotations
 import numpy as np
 
 from app.control.impedance import ControlOutput, active_svd
+from app.control.limits import NO_SATURATION, prioritised_saturation
 from app.control.regions import classify
 from app.control.safety import bound_acceleration
+
+
+def _bounded(ctrl, qdd_avoid, qdd_task, kin, dt_s):
+    if ctrl.limits is not None:
+        qdd, info = prioritised_saturation(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, ctrl.limits)
+        return qdd, info.cut, info
+    qdd, sat = bound_acceleration(qdd_avoid + qdd_task, ctrl.a_max)
+    return qdd, sat, NO_SATURATION
 
 
 class TransposeJacobian:
     name = "tj"
 
-    def __init__(self, k_r: float = 100.0, b_r: float = 20.0, K_x: float = 10.0, B_x: float = 6.3246, a_max=None):
-        self.k_r, self.b_r, self.K_x, self.B_x, self.a_max = k_r, b_r, K_x, B_x, a_max
+    def __init__(self, k_r: float = 100.0, b_r: float = 20.0, K_x: float = 10.0, B_x: float = 6.3246, a_max=None,
+                 limits=None):
+        self.k_r, self.b_r, self.K_x, self.B_x, self.a_max, self.limits = k_r, b_r, K_x, B_x, a_max, limits
 
     def compute(self, risk, kin, task, dt_s: float) -> ControlOutput:
         n = kin.q.shape[0]
@@ -39,19 +57,21 @@ class TransposeJacobian:
         qdd_task = task.J_x.T @ f_task
         if risk.m:
             N = np.eye(n) - np.linalg.pinv(J, rcond=1e-10) @ J
-            qdd = J.T @ (-self.k_r * risk.r_plus - self.b_r * risk.r_plus_dot) + N @ qdd_task
+            qdd_avoid = J.T @ (-self.k_r * risk.r_plus - self.b_r * risk.r_plus_dot)
+            qdd_task = N @ qdd_task
         else:
-            qdd = qdd_task
-        qdd, sat = bound_acceleration(qdd, self.a_max)
+            qdd_avoid = np.zeros(n)
+        qdd, sat, info = _bounded(self, qdd_avoid, qdd_task, kin, dt_s)
         _, sigma, _ = active_svd(J)
-        return ControlOutput(qdd, classify(np.ones_like(sigma)), sigma, np.ones_like(sigma), 1.0, sat)
+        return ControlOutput(qdd, classify(np.ones_like(sigma)), sigma, np.ones_like(sigma), 1.0, sat, saturation=info)
 
 
 class VelocityLevel:
     name = "vl"
 
-    def __init__(self, d_m: float = 0.15, n_exp: float = 7.0, v0: float = 1.0, K_x: float = 10.0, a_max=None):
-        self.d_m, self.n_exp, self.v0, self.K_x, self.a_max = d_m, n_exp, v0, K_x, a_max
+    def __init__(self, d_m: float = 0.15, n_exp: float = 7.0, v0: float = 1.0, K_x: float = 10.0, a_max=None,
+                 limits=None):
+        self.d_m, self.n_exp, self.v0, self.K_x, self.a_max, self.limits = d_m, n_exp, v0, K_x, a_max, limits
 
     def lam(self, d_closest_m: float) -> float:
         """Eq (36)."""
@@ -66,11 +86,14 @@ class VelocityLevel:
         g = risk.closest_grad_d
         gg = float(g @ g)
         lam = self.lam(risk.closest_distance_m)
+        qd = kin.qd
         if gg > 1e-18 and lam > 0.0:
             Jp = g / gg  # pseudo-inverse of the 1 x n row
-            qd_vl = lam * Jp * self.v0 + (np.eye(n) - lam * np.outer(Jp, g)) @ qd_task
+            # qd_VL - qd = lam J+ (v0 - J qd) + (I - lam J+ J)(qd_task - qd): avoidance + task
+            qdd_avoid = lam * Jp * (self.v0 - float(g @ qd)) / dt_s
+            qdd_task = (qd_task - qd - lam * Jp * float(g @ (qd_task - qd))) / dt_s
         else:
-            qd_vl = qd_task
-        qdd, sat = bound_acceleration((qd_vl - kin.qd) / dt_s, self.a_max)
+            qdd_avoid, qdd_task = np.zeros(n), (qd_task - qd) / dt_s
+        qdd, sat, info = _bounded(self, qdd_avoid, qdd_task, kin, dt_s)
         _, sigma, _ = active_svd(risk.J)
-        return ControlOutput(qdd, classify(np.ones_like(sigma)), sigma, np.ones_like(sigma), 1.0, sat)
+        return ControlOutput(qdd, classify(np.ones_like(sigma)), sigma, np.ones_like(sigma), 1.0, sat, saturation=info)

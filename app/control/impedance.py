@@ -22,6 +22,11 @@ The factor is capped at ``1 / (b_r dt)``: beyond it the explicit damping term it
 make the sampled loop unstable (the Corollary's discrete-time argument).
 
 Singular values count as non-zero when ``sigma_i > max(SIGMA_FLOOR, m n eps sigma_max)``.
+
+Output bound: with joint limits (``limits``, the engine's default) the command is split as in (22)
+into the avoidance ``P̄ q̈_r`` and the task ``N̄ q̈_o`` and saturated with the task cut first
+(app.control.limits); without them, with ``a_max`` the whole command is scaled uniformly into the
+acceleration limits (the paper's simulations).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.control.limits import NO_SATURATION, Saturation, prioritised_saturation
 from app.control.regions import REGIONS, classify
 from app.control.safety import bound_acceleration
 from app.errors import ParamError
@@ -76,8 +82,9 @@ class ControlOutput:
     sigma: np.ndarray  # (k,) non-zero singular values of J
     psi: np.ndarray  # (k,) diagonal of Psi
     b_f: float  # eq 33 factor
-    saturated: bool  # the acceleration bound scaled the command
+    saturated: bool  # the output bound cut the command
     fault: str | None = None  # set when the safe hold replaced the law
+    saturation: Saturation = NO_SATURATION  # what the prioritised saturation cut, and why
 
     @property
     def k(self) -> int:
@@ -111,26 +118,35 @@ class VirtualImpedance:
 
     name = "vic"
 
-    def __init__(self, params: VICParams | None = None, a_max: np.ndarray | None = None, engine: str = "numba"):
+    def __init__(self, params: VICParams | None = None, a_max: np.ndarray | None = None, engine: str = "numba",
+                 limits=None):
         if engine not in ("numba", "numpy"):
             raise ParamError("engine", f"unknown engine {engine!r}; choose one of numba, numpy")
         self.params = params or VICParams()
         self.a_max = a_max
+        self.limits = limits  # JointLimits: prioritised saturation (app.control.limits)
         self.engine = engine
 
     def compute(self, risk, kin, task, dt_s: float) -> ControlOutput:
         if self.engine == "numpy":
             return self.compute_numpy(risk, kin, task, dt_s)
-        from app.control.kernels import PSI_CODES, vic_law
+        from app.control.kernels import PSI_CODES, acceleration_box, vic_law
 
         p = self.params
         use = self.a_max is not None
-        qdd, sigma, Psi, b_f, sat, region = vic_law(
+        lim = self.limits
+        if lim is not None:
+            lo, hi, blo, bhi = acceleration_box(kin.q, kin.qd, float(dt_s), lim.q_min_rad, lim.q_max_rad,
+                                                lim.v_max_rad_s, lim.a_max_rad_s2)
+        else:
+            lo = hi = _NO_LIMIT
+            blo = bhi = _NO_CODES
+        qdd, sigma, Psi, b_f, sat, region, info = vic_law(
             risk.J, risk.r_plus, risk.drift, risk.w, kin.qd, task.qdd_o,
             float(p.k_r), float(p.b_r), float(p.sigma_thre), PSI_CODES[p.psi], float(p.qd_thre_rad_s), float(dt_s),
-            self.a_max if use else _NO_LIMIT, use,
+            self.a_max if use else _NO_LIMIT, use, lo, hi, blo, bhi, lim is not None,
         )
-        return ControlOutput(qdd, REGIONS[region], sigma, Psi, b_f, sat)
+        return ControlOutput(qdd, REGIONS[region], sigma, Psi, b_f, sat, saturation=saturation_of(info))
 
     def compute_numpy(self, risk, kin, task, dt_s: float) -> ControlOutput:
         """The law as written in the paper, in numpy: the oracle of the compiled path."""
@@ -140,10 +156,30 @@ class VirtualImpedance:
         b_f = damping_factor(qd, p.qd_thre_rad_s, p.b_r, dt_s)
         b_r = b_f * p.b_r
         if sigma.size == 0:
-            qdd, sat = bound_acceleration(qdd_o, self.a_max)
-            return ControlOutput(qdd, "S_o", sigma, sigma, b_f, sat)
+            qdd, sat, info = self._bound(np.zeros_like(qdd_o), qdd_o, kin, dt_s)
+            return ControlOutput(qdd, "S_o", sigma, sigma, b_f, sat, saturation=info)
         Psi = psi(sigma, p.sigma_thre, p.psi)
         c = risk.drift + b_r * risk.w  # w = 0 unless obstacle motion is enabled
-        qdd = qdd_o - V @ ((Psi / sigma) * (U.T @ (p.k_r * risk.r_plus + c)) + Psi * (V.T @ (qdd_o + b_r * qd)))
-        qdd, sat = bound_acceleration(qdd, self.a_max)
-        return ControlOutput(qdd, classify(Psi), sigma, Psi, b_f, sat)
+        qdd_avoid = -V @ ((Psi / sigma) * (U.T @ (p.k_r * risk.r_plus + c)) + Psi * (V.T @ (b_r * qd)))  # P̄ q̈_r
+        qdd_task = qdd_o - V @ (Psi * (V.T @ qdd_o))  # N̄ q̈_o
+        qdd, sat, info = self._bound(qdd_avoid, qdd_task, kin, dt_s)
+        return ControlOutput(qdd, classify(Psi), sigma, Psi, b_f, sat, saturation=info)
+
+    def _bound(self, qdd_avoid, qdd_task, kin, dt_s):
+        if self.limits is not None:
+            qdd, info = prioritised_saturation(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, self.limits)
+            return qdd, info.cut, info
+        qdd, sat = bound_acceleration(qdd_avoid + qdd_task, self.a_max)
+        return qdd, sat, NO_SATURATION
+
+
+_NO_CODES = np.zeros(0, np.int64)
+
+
+def saturation_of(info) -> Saturation:
+    """The compiled kernels' ``(task scale, avoidance scale, joint, bound code)`` as a Saturation."""
+    from app.control.limits import BIND_NAMES
+
+    if info[0] >= 1.0 and info[1] >= 1.0:
+        return NO_SATURATION
+    return Saturation(float(info[0]), float(info[1]), int(info[2]), BIND_NAMES[int(info[3])])

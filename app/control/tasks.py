@@ -3,9 +3,13 @@ r"""Original controllers qdd_o (paper §3: "the robot is originally stabilized w
 * :class:`JointImpedance` — hold (or track) a joint pose: ``qdd_o = qdd_ref - K_q (q - q_ref) - B_q (qd - qd_ref)``.
 * :class:`CartesianImpedance` — position impedance of the tool point along a reference (eq 32's
   form): ``qdd_o = J_x^# (xdd_r - K_x e - B_x ed - Jdot_x qd)`` with the orientation under pure
-  damping ``-B_w omega`` (§4.3, "for numerical stability"), switched off while avoidance is
-  active, and joint damping ``-B_null qd`` in the task's null space so the original dynamics
-  stays stable (the Theorem's assumption). ``J^#`` is a damped least-squares inverse.
+  damping ``-B_w omega`` (§4.3, "for numerical stability"), and joint damping ``-B_null qd`` in
+  the task's null space so the original dynamics stays stable (the Theorem's assumption).
+  ``J^#`` is a damped least-squares inverse. The orientation rows are weighted by
+  :func:`orientation_weight` ``beta = 1 - clip(max r_i / 0.1, 0, 1)``: they fade out continuously as
+  a risk grows (so the avoidance can use the wrist) instead of switching off when the first
+  pair activates, which made qdd_o jump while Psi ~ 0 — against the law's continuity (§3.3).
+  Rows with a zero J_r row (a pair no joint can change) do not count.
 
 Each returns :class:`TaskTerms`, which also carries the Cartesian quantities the baselines (34),
 (35) and the reports use.
@@ -18,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from app.errors import ParamError
-from app.control.trajectory import FixedPoint, Reference
+from app.control.trajectory import FixedPoint, Reference, scaled_reference
 
 
 @dataclass(frozen=True)
@@ -29,6 +33,21 @@ class TaskTerms:
     ref: Reference
     J_x: np.ndarray  # (3, n) tool point linear Jacobian
     tracking_error_m: float
+
+
+#: the risk over which the orientation rows fade out (r = 0.1: 2.5 cm inside a 25 cm buffer)
+ORIENTATION_FADE_R = 0.1
+
+
+def orientation_weight(risk) -> float:
+    """``beta = 1 - clip(max r_i / ORIENTATION_FADE_R, 0, 1)`` over the active rows whose J_r row is not zero: 1 at
+    the activation boundary (r = 0), so qdd_o is continuous in the risk (compiled twin:
+    app.control.kernels.orientation_weight)."""
+    if risk is None or risk.m == 0:
+        return 1.0
+    live = np.any(risk.J_r != 0.0, axis=1)
+    worst = float(risk.r[live].max()) if np.any(live) else 0.0
+    return 1.0 - min(max(worst / ORIENTATION_FADE_R, 0.0), 1.0)
 
 
 def dls_inverse(J: np.ndarray, damping: float) -> np.ndarray:
@@ -62,11 +81,11 @@ class JointImpedance:
     def with_gains(self, **kw) -> "JointImpedance":
         return replace(self, **kw)
 
-    def kernel_args(self, t_s: float):
+    def kernel_args(self, t_s: float, speed_scale: float = 1.0):
         """(task code, gains, q_ref, reference) for the fused compiled tick."""
         return 0, self._gains, self.q_ref_rad, None
 
-    def terms(self, robot, kin, tool, t_s: float, avoidance_active: bool) -> TaskTerms:
+    def terms(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
         qdd = -self.K_q * (kin.q - self.q_ref_rad) - self.B_q * kin.qd
         ref = FixedPoint(tool.x_m).at(t_s)
         return TaskTerms(qdd, tool.x_m, tool.J_x[:3] @ kin.qd, ref, tool.J_x[:3], 0.0)
@@ -90,34 +109,32 @@ class CartesianImpedance:
     def with_gains(self, **kw) -> "CartesianImpedance":
         return replace(self, **kw)
 
-    def kernel_args(self, t_s: float):
-        return 1, self._gains, None, self.trajectory.at(t_s)
+    def kernel_args(self, t_s: float, speed_scale: float = 1.0):
+        return 1, self._gains, None, scaled_reference(self.trajectory, t_s, speed_scale)
 
-    def terms(self, robot, kin, tool, t_s: float, avoidance_active: bool) -> TaskTerms:
-        """qdd_o (compiled, app.control.kernels.cartesian_task; :meth:`terms_numpy` is the oracle)."""
+    def terms(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
+        """qdd_o (compiled, app.control.kernels.cartesian_task; :meth:`terms_numpy` is the oracle).
+        ``t_s`` is the task's phase and ``speed_scale`` the rate at which it advances (SSM)."""
         from app.control.kernels import cartesian_task
 
-        ref = self.trajectory.at(t_s)
+        ref = scaled_reference(self.trajectory, t_s, speed_scale)
         qdd, xd = cartesian_task(
             tool.J_x, tool.x_m, ref.xd_m_s, ref.xdd_m_s2, ref.x_m, tool.a_drift_m_s2, tool.omega_rad_s,
             tool.alpha_drift_rad_s2, kin.qd, float(self.K_x), float(self.B_x), float(self.B_w), float(self.B_null),
-            float(self.dls_damping), bool(avoidance_active),
+            float(self.dls_damping), float(beta),
         )
         e = tool.x_m - ref.x_m
         return TaskTerms(qdd, tool.x_m, xd, ref, tool.J_x[:3], float(np.sqrt(e @ e)))
 
-    def terms_numpy(self, robot, kin, tool, t_s: float, avoidance_active: bool) -> TaskTerms:
-        ref = self.trajectory.at(t_s)
+    def terms_numpy(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
+        ref = scaled_reference(self.trajectory, t_s, speed_scale)
         Jv = tool.J_x[:3]
         xd = Jv @ kin.qd
         e = tool.x_m - ref.x_m
         ed = xd - ref.xd_m_s
         acc = ref.xdd_m_s2 - self.K_x * e - self.B_x * ed - tool.a_drift_m_s2
-        if avoidance_active:
-            Jt, rhs = Jv, acc
-        else:
-            Jt = tool.J_x
-            rhs = np.concatenate([acc, -self.B_w * tool.omega_rad_s - tool.alpha_drift_rad_s2])
+        Jt = np.vstack([Jv, beta * tool.J_x[3:]])
+        rhs = np.concatenate([acc, beta * (-self.B_w * tool.omega_rad_s - tool.alpha_drift_rad_s2)])
         Jinv = dls_inverse(Jt, self.dls_damping)
         N = np.eye(robot.n) - Jinv @ Jt
         qdd = Jinv @ rhs + N @ (-self.B_null * kin.qd)

@@ -1,6 +1,9 @@
 """One controller tick: a pure function of (state, obstacles, params, task).
 
     q, qd -> kinematics -> risk space (eqs 2-11) -> original controller qdd_o -> law (14-22) -> qdd_d
+          -> prioritised saturation into the joint-limit box (app.control.limits)
+          -> speed and separation monitoring (ISO/TS 15066 §5.5.4, app.control.ssm): the task's
+             speed scale for the next tick
 
 No I/O, no locks. Non-finite input (state or obstacles) or a non-finite result never leaves the
 tick: it answers with the safe hold (bounded braking, app.control.safety) and names the fault.
@@ -11,10 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from app.control.fast_tick import fused_vic_tick
-from app.control.impedance import ControlOutput, VirtualImpedance
+from app.control.impedance import ControlOutput, VirtualImpedance, saturation_of
 from app.control.kernels import PSI_CODES
+from app.control.limits import JointLimits, brake_command
+from app.control.ssm import ISO_HUMAN_SPEED_M_S, SSMParams, SSMState, ssm_margin
 from app.control.regions import REGIONS
-from app.control.tasks import TaskTerms
+from app.control.tasks import TaskTerms, orientation_weight
 from app.control.trajectory import FixedPoint
 from app.control.safety import hold_command
 from app.errors import NonFiniteError
@@ -29,18 +34,20 @@ class TickResult:
     the tick faulted before the risk space), ``task`` and ``tool`` are built on first access on
     the fused path (the loop reads them only when it publishes a snapshot)."""
 
-    __slots__ = ("qdd_rad_s2", "region", "_out", "_risk", "_task", "_tool", "_raw")
+    __slots__ = ("qdd_rad_s2", "region", "ssm", "saturated", "_out", "_risk", "_task", "_tool", "_raw")
 
-    def __init__(self, qdd, out=None, risk=None, task=None, tool=None, region=None, raw=None):
+    def __init__(self, qdd, out=None, risk=None, task=None, tool=None, region=None, raw=None, ssm=None, saturated=None):
         self.qdd_rad_s2 = qdd
         self.region = out.region if out is not None else region
+        self.ssm: SSMState = ssm if ssm is not None else _NO_SSM  # speed and separation monitoring
+        self.saturated = bool(out.saturated) if saturated is None else bool(saturated)  # the output bound cut it
         self._out, self._risk, self._task, self._tool, self._raw = out, risk, task, tool, raw
 
     def _build(self):
         raw, self._raw = self._raw, None
         if raw is None:
             return
-        qdd, region, (sigma, psi, b_f, sat), rk, tool, qdd_o, xd, ref, t_s = raw
+        qdd, region, (sigma, psi, b_f, sat), rk, tool, qdd_o, xd, ref, t_s, satinfo = raw
         (_, pair, kind, r, r_plus, dphi, J_r, Jm, drift, w, rpd, x_r, x_o, d_c, d_j, min_obs, min_self, grad, closest) = rk
         self._risk = RiskState(pair, kind, r, r_plus, dphi, J_r, Jm, drift, w, rpd, x_r, x_o, d_c, d_j,
                                float(min_obs), float(min_self), grad, float(closest))
@@ -52,7 +59,7 @@ class TickResult:
             e = x - ref.x_m
             err = float(np.sqrt(e @ e))
         self._task = TaskTerms(qdd_o, x, xd, ref, self._tool.J_x[:3], err)
-        self._out = ControlOutput(qdd, REGIONS[region], sigma, psi, b_f, sat)
+        self._out = ControlOutput(qdd, REGIONS[region], sigma, psi, b_f, sat, saturation=saturation_of(satinfo))
 
     @property
     def fault(self) -> str | None:
@@ -63,7 +70,7 @@ class TickResult:
         """``(min obstacle distance, min self distance, ||r_+||, tracking error)`` without building
         the full objects (the loop calls this every tick for the report)."""
         if self._raw is not None:
-            _, _, _, rk, tool, _, _, ref, _ = self._raw
+            _, _, _, rk, tool, _, _, ref, _, _ = self._raw
             rp = rk[4]
             err = 0.0
             if ref is not None:
@@ -101,16 +108,31 @@ class TickResult:
 
 
 class ControlTick:
-    def __init__(self, robot, controller, task, risk_params: RiskParams | None = None, a_max="robot"):
+    """``tick(q, qd, obstacles, t_s, dt_s, speed_scale=1) -> TickResult``.
+
+    ``limits`` (:class:`~app.control.limits.JointLimits`): every command stays in the joint-limit
+    box, the task cut before the avoidance (the engine's mode). Without it, ``a_max`` bounds the
+    acceleration uniformly (the paper's simulations). ``ssm`` (:class:`SSMParams`, needs
+    ``limits``): the result carries the ISO/TS 15066 margin and the task speed scale. ``t_s`` is
+    the task's phase (the engine advances it by ``speed_scale dt`` per tick)."""
+
+    def __init__(self, robot, controller, task, risk_params: RiskParams | None = None, a_max="robot",
+                 limits: JointLimits | None = None, ssm: SSMParams | None = None):
         self.robot = robot
         self.risk_space = RiskSpace(robot)
         self.controller = controller
         self.task = task
         self.risk_params = risk_params or RiskParams()
+        self.limits = limits
+        self.ssm = ssm if limits is not None else None
+        if limits is not None:
+            a_max = limits.a_max_rad_s2
         self.a_max = robot.a_max_rad_s2 if isinstance(a_max, str) else a_max
         self._checked_obstacles = None
         if hasattr(controller, "a_max"):
             controller.a_max = self.a_max
+        if hasattr(controller, "limits"):
+            controller.limits = limits
 
     @property
     def fused(self) -> bool:
@@ -121,54 +143,80 @@ class ControlTick:
             and hasattr(self.task, "kernel_args")
         )
 
-    def __call__(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float) -> TickResult:
+    def __call__(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float, speed_scale: float = 1.0) -> TickResult:
         try:
             check_state_finite(q, qd)
             if obstacles is not self._checked_obstacles:  # obstacle sets change at sensor rate, not per tick
                 obstacles.check_finite()
                 self._checked_obstacles = obstacles
             if self.fused:
-                return self._fused(q, qd, obstacles, t_s, dt_s)
+                return self._fused(q, qd, obstacles, t_s, dt_s, speed_scale)
             kin = self.robot.kinematics(q, qd)
             risk = self.risk_space.evaluate(kin, obstacles, self.risk_params)
             tool = self.robot.tool(kin)
-            task = self.task.terms(self.robot, kin, tool, t_s, risk.m > 0)
+            task = self.task.terms(self.robot, kin, tool, t_s, orientation_weight(risk), speed_scale)
             out = self.controller.compute(risk, kin, task, dt_s)
             if not np.isfinite(out.qdd_rad_s2 @ out.qdd_rad_s2):
                 raise NonFiniteError("controller produced a non-finite acceleration")
-            return TickResult(out.qdd_rad_s2, out, risk, task, tool)
+            ssm = None
+            if self.ssm is not None:
+                ssm = ssm_margin(kin, self.robot, obstacles, risk.d_cart_m, self.risk_space.table(obstacles.count),
+                                 self.limits.a_max_rad_s2, self.ssm)
+            return TickResult(out.qdd_rad_s2, out, risk, task, tool, ssm=ssm)
         except NonFiniteError as exc:
-            return self._hold(qd, dt_s, str(exc))
+            return self._hold(q, qd, dt_s, str(exc))
 
-    def _hold(self, qd, dt_s: float, why: str) -> TickResult:
-        qdd = hold_command(qd, self.a_max, dt_s)
+    def _hold(self, q, qd, dt_s: float, why: str) -> TickResult:
+        qdd = self.brake(q, qd, dt_s)
         z = np.zeros(0)
-        return TickResult(qdd, ControlOutput(qdd, "S_o", z, z, 1.0, True, fault=why), None, None, None)
+        return TickResult(qdd, ControlOutput(qdd, "S_o", z, z, 1.0, True, fault=why), None, None, None,
+                          ssm=_HOLD_SSM if self.ssm is not None else None)
 
-    def _fused(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float) -> TickResult:
+    def brake(self, q, qd, dt_s: float) -> np.ndarray:
+        """The bounded stop (faults, stale tracking): inside the joint-limit box when limits are
+        set, else ``-qd/dt`` scaled into a_max."""
+        if self.limits is not None and np.all(np.isfinite(q)) and np.all(np.isfinite(qd)):
+            return brake_command(q, qd, dt_s, self.limits)
+        return hold_command(qd, self.a_max, dt_s)
+
+    def _fused(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float, speed_scale: float) -> TickResult:
         robot, caps, rp, p = self.robot, self.robot.capsules, self.risk_params, self.controller.params
         tab = self.risk_space.table(obstacles.count)
-        code, gains, q_ref, ref = self.task.kernel_args(t_s)
+        code, gains, q_ref, ref = self.task.kernel_args(t_s, speed_scale)
         z3 = _Z3
         use = self.a_max is not None
+        lim, ssm = self.limits, self.ssm
+        box = lim is not None
         H, J, dJ = robot.pinocchio_terms(q, qd)
-        qdd, region, law, rk, tool, qdd_o, xd = fused_vic_tick(
+        qdd, region, law, rk, tool, qdd_o, xd, satinfo, ssm_out = fused_vic_tick(
             H, J, dJ, q, qd, robot.p_last_tool_m, robot.R_last_tool,
             caps.link, caps.a_link_m, caps.b_link_m, caps.radius_m, self.risk_space._support,
             obstacles.a_m, obstacles.b_m, obstacles.radius_m,
             obstacles.va_m_s, obstacles.vb_m_s, obstacles.aa_m_s2, obstacles.ab_m_s2,
-            tab.ia, tab.ib, tab.link_a, tab.link_b, tab.obstacle_index, tab.n_obstacle_pairs,
+            tab.ia, tab.ib, tab.link_a, tab.link_b, tab.obstacle_index, tab.n_obstacle_pairs, tab.movable,
             robot.q_min_rad, robot.q_max_rad, float(rp.dbar_C_m), float(rp.dbar_self_m), float(rp.dbar_J_rad),
             PHI_CODES[rp.phi], bool(rp.obstacle_velocity), MIN_CENTRE_DIST_M,
             code, gains, q if q_ref is None else q_ref,
             z3 if ref is None else ref.x_m, z3 if ref is None else ref.xd_m_s, z3 if ref is None else ref.xdd_m_s2,
             float(p.k_r), float(p.b_r), float(p.sigma_thre), PSI_CODES[p.psi], float(p.qd_thre_rad_s), float(dt_s),
             self.a_max if use else _NO_LIMIT, use,
+            lim.q_min_rad if box else _NO_LIMIT, lim.q_max_rad if box else _NO_LIMIT,
+            lim.v_max_rad_s if box else _NO_LIMIT, lim.a_max_rad_s2 if box else _NO_LIMIT, box,
+            ssm is not None, *(_ssm_args(ssm) if ssm is not None else _NO_SSM_ARGS),
         )
         if not np.isfinite(qdd @ qdd):
-            return self._hold(qd, dt_s, "controller produced a non-finite acceleration")
-        return TickResult(qdd, region=REGIONS[region], raw=(qdd, region, law, rk, tool, qdd_o, xd, ref, t_s))
+            return self._hold(q, qd, dt_s, "controller produced a non-finite acceleration")
+        return TickResult(qdd, region=REGIONS[region], raw=(qdd, region, law, rk, tool, qdd_o, xd, ref, t_s, satinfo),
+                          ssm=SSMState(*ssm_out) if ssm is not None else None, saturated=law[3])
 
 
+def _ssm_args(ssm: SSMParams) -> tuple:
+    return (float(ssm.reaction_s), float(ssm.uncertainty_m), float(ssm.band_m),
+            ISO_HUMAN_SPEED_M_S if ssm.human_speed == "iso" else 0.0)
+
+
+_NO_SSM_ARGS = (0.0, 0.0, 1.0, 0.0)
+_NO_SSM = SSMState(float("inf"), 1.0, -1)
+_HOLD_SSM = SSMState(float("inf"), 0.0, -1)  # a fault holds the task too
 _Z3 = np.zeros(3)
 _NO_LIMIT = np.ones(0)

@@ -61,6 +61,16 @@ class Polygon:
         return Reference(self.vertices_m[k] + s * e, sd * e, sdd * e)
 
 
+def scaled_reference(trajectory, phase_s: float, speed_scale: float = 1.0) -> Reference:
+    """The reference at ``phase_s`` of a trajectory whose phase advances at ``speed_scale``
+    (d phase / dt, in [0, 1]; speed and separation monitoring slows the task this way): the
+    velocity scales with it, the acceleration with its square (its rate of change neglected)."""
+    ref = trajectory.at(phase_s)
+    if speed_scale == 1.0:
+        return ref
+    return Reference(ref.x_m, speed_scale * ref.xd_m_s, speed_scale * speed_scale * ref.xdd_m_s2)
+
+
 def triangle(centre_m, size_m: float = 0.2, edge_time_s: float = 1.5) -> Polygon:
     """An equilateral triangle in the vertical plane through ``centre_m`` facing +x."""
     c = np.asarray(centre_m, float)

@@ -34,7 +34,7 @@ def risk_kernel(
     cap_link, cap_a, cap_b, cap_r,
     R_link, p_link,
     obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
-    ia, ib, link_a, link_b, obs_idx, n_obs_pairs,
+    ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
     JW, V, A, support,
     q, qd, q_min, q_max,
     dbar_C, dbar_self, dbar_J, phi_code, use_env, min_centre_dist,
@@ -94,7 +94,7 @@ def risk_kernel(
         if is_obs:
             if d < min_obs:
                 min_obs = d
-            if link_a[p] > 0 and d < best_d:  # closest pair on a moving link (for the VL baseline)
+            if movable[p] and d < best_d:  # closest pair on geometry that q moves (for the VL baseline)
                 best_d = d
                 best = p
                 bnx, bny, bnz, bxx, bxy, bxz = nx, ny, nz, xax, xay, xaz

@@ -30,6 +30,15 @@ Drift ``c`` (what eq 7 adds to ``J qdd``): ``rdd_+ = J qdd + c`` with
 ``v_rel = (j_2 - j_1) qd``, ``a_rel = d/dt(j_2 - j_1) qd``. Eq (11) as printed says "if P_i in C_j";
 that is a typo: this is the C_c formula and C_j rows have ``Jdot_r = 0``.
 
+What the drift is, exactly: eq (11) with the witness points *frozen in their link frames* over
+the tick (the paper says so at the end of §3.2: the witness points' own sliding along the
+capsules is neglected), i.e. ``d/dt(j_2 - j_1)`` is the time variation of the point Jacobians
+at fixed body points, plus the centripetal term of the rotating normal. It is not the exact
+``J̇q̇`` of the distance function: when the witness points slide (a capsule rolling along
+another), the true second derivative of ``d`` differs by the sliding terms. Their size on random
+scenes is measured in ``tests/test_risk.py::test_drift_frozen_witness_error_is_small`` (finite
+differences of ``r_+`` along the motion against ``J q̈ + c``).
+
 Moving obstacles (paper §3.2, behind ``obstacle_velocity``): the obstacle's witness point velocity
 and acceleration enter ``v_rel``/``a_rel``; the part of ``rd_+`` not produced by ``qd`` is ``w``,
 so ``rd_+ = J qd + w``. With the switch off, ``w = 0`` and ``c = Jdot qd`` exactly (eqs 10-11).
@@ -94,8 +103,9 @@ class RiskState:
     d_joint_rad: np.ndarray  # (2n,) distance to every joint limit (lower then upper)
     min_obstacle_distance_m: float  # inf without obstacles
     min_self_distance_m: float
-    closest_grad_d: np.ndarray  # (n,) d(distance)/dq of the closest obstacle pair on a moving link
-    closest_distance_m: float  # its distance (inf if none); the fixed pedestal is left out
+    closest_grad_d: np.ndarray  # (n,) d(distance)/dq of the closest obstacle pair on movable geometry
+    closest_distance_m: float  # its distance (inf if none); fixed geometry (the pedestal, the
+    # shoulder sphere on joint 1's axis: RobotCapsules.movable) is left out
 
     @property
     def m(self) -> int:
@@ -159,7 +169,7 @@ class RiskSpace:
             kin.R_world_link, kin.p_world_link,
             obstacles.a_m, obstacles.b_m, obstacles.radius_m,
             obstacles.va_m_s, obstacles.vb_m_s, obstacles.aa_m_s2, obstacles.ab_m_s2,
-            tab.ia, tab.ib, tab.link_a, tab.link_b, tab.obstacle_index, tab.n_obstacle_pairs,
+            tab.ia, tab.ib, tab.link_a, tab.link_b, tab.obstacle_index, tab.n_obstacle_pairs, tab.movable,
             kin.J_world, kin.V_world_link, kin.A_world_link, self._support,
             kin.q, kin.qd, robot.q_min_rad, robot.q_max_rad,
             float(params.dbar_C_m), float(params.dbar_self_m), float(params.dbar_J_rad),
@@ -245,7 +255,7 @@ class RiskSpace:
         obs_d = d_c[: tab.n_obstacle_pairs]
         self_d = d_c[tab.n_obstacle_pairs :]
         grad = np.zeros(n)
-        movable = np.flatnonzero(tab.link_a[: tab.n_obstacle_pairs] > 0)
+        movable = np.flatnonzero(tab.movable[: tab.n_obstacle_pairs])
         closest = float("inf")
         if movable.size:
             i = int(movable[np.argmin(obs_d[movable])])
@@ -288,6 +298,7 @@ class _PairTable:
     n_cart: int
     n_obstacle_pairs: int  # obstacle pairs come first in the table
     names: tuple[str, ...]
+    movable: np.ndarray  # (P,) bool: the robot capsule of the pair is movable (RobotCapsules.movable)
 
     @staticmethod
     def build(robot, self_pairs: np.ndarray, K: int) -> "_PairTable":
@@ -310,6 +321,7 @@ class _PairTable:
             ia, ib, link_a, link_b, kind, is_obs,
             np.concatenate([ob, np.full(self_pairs.shape[0], -1)]).astype(np.int64),
             int(ia.shape[0]), int(oa.shape[0]), names,
+            np.asarray(robot.capsules.movable, dtype=np.bool_)[ia].copy(),
         )
 
     def pair_name(self, robot, pair: int) -> str:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import tomllib
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -43,6 +43,10 @@ class RobotCapsules:
     b_link_m: np.ndarray  # (C, 3)
     radius_m: np.ndarray  # (C,)
     self_pairs: np.ndarray  # (P, 2) int, capsule index pairs checked for self collision
+    #: (C,) bool: some joint moves the capsule. False for the base's and for a capsule that sits on
+    #: the axes of every joint that moves its link (the shoulder sphere on joint 1's axis): such
+    #: geometry is fixed like the pedestal, its distance gradient is identically zero.
+    movable: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,20 @@ class RobotModel:
         # support[i, k]: joint k moves link i (serial chain)
         self.support = np.tri(self.n + 1, self.n, -1, dtype=bool)
         self._eye = np.eye(3)
+        self.capsules = replace(self.capsules, movable=self._movable_capsules())
+
+    def _movable_capsules(self) -> np.ndarray:
+        """A capsule is movable iff its end points move for some q (checked on a fixed sample of
+        configurations inside the limits: a point on an axis stays put for every q)."""
+        rng = np.random.default_rng(0)
+        z = np.zeros(self.n)
+        ends = []
+        for _ in range(8):
+            q = rng.uniform(self.q_min_rad, self.q_max_rad)
+            a, b = self.capsules_world(self.kinematics(q, z))
+            ends.append(np.hstack([a, b]))
+        ends = np.array(ends)
+        return np.ptp(ends, axis=0).max(axis=1) > 1e-9
 
     # ------------------------------------------------------------------ kinematics
     def pinocchio_terms(self, q: np.ndarray, qd: np.ndarray):
