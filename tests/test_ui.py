@@ -228,7 +228,7 @@ def live():
     drives = FakeDrives(list(eng.robot.joint_names))
     ui = pw = browser = None
     try:
-        ui = UiServer(eng, host="127.0.0.1", port=0, token=TOKEN, drives=drives)
+        ui = UiServer(eng, host="127.0.0.1", port=0, token=TOKEN, drives=drives, lock_changes=True)  # as beyond loopback
         pw = sync_api.sync_playwright().start()
         browser = pw.chromium.launch(executable_path=CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium"),
                                      headless=True, args=ARGS)
@@ -356,15 +356,11 @@ def test_drive_toggle_confirms_and_stop_disarms(live):
     dialog.get_by_role("button", name="Cancel").dispatch_event("click")
     dialog.wait_for(state="detached", timeout=15_000)
     assert drives.calls == [] and not box.is_checked() and ui.drive_panel.toggle.value is False
-    # beyond loopback the token is needed: a wrong one arms nothing
+    # this browser typed the token in its unlock box (test_locked_until_the_token_is_typed): no token asked again
+    # (a browser that did not: tests/test_security_web.py)
     box.dispatch_event("click")
     dialog.get_by_text("Stream to the drives?").wait_for(timeout=15_000)
-    token = dialog.locator("input").first
-    token.fill("wrong", force=True)
-    dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
-    dialog.get_by_text("wrong token").wait_for(timeout=15_000)
-    assert drives.calls == []
-    token.fill(TOKEN, force=True)
+    assert dialog.locator("input").count() == 0
     dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
     assert _wait(lambda: drives.calls == ["arm"]), drives.calls
     dialog.wait_for(state="detached", timeout=15_000)
