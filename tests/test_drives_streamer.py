@@ -21,39 +21,83 @@ Q_MAX = np.array([j.q_max_rad for j in load_dh().joints])
 
 
 class FakeEngine:
-    """robot_state / sync_to with a scripted q(t) = q_sync + fn(t - t_sync); a 1 kHz tick."""
+    """robot_state / sync_to with a scripted q(t) = q_sync + fn(t - t_sync); a 1 kHz tick.
 
-    def __init__(self, fn=None):
+    ``step_ms=None``: the tick follows the wall clock (q is evaluated at the tick's time, as an
+    engine publishes it). ``step_ms=5``: every robot_state() call advances the engine by 5 ms
+    (a deterministic engine clock, independent of how late the streamer runs)."""
+
+    def __init__(self, fn=None, step_ms=None):
         self.t0 = time.monotonic()
         self.q_sync = np.zeros(6)
-        self.t_sync = self.t0
+        self.t_sync = 0.0  # engine time [s] of the last sync
         self.fn = fn or (lambda t: np.zeros(6))
         self.syncs = []
         self.frozen_tick = None
         self.stale = False
+        self.step_ms = step_ms
+        self._tick = 0
         self.lock = threading.Lock()
 
+    def _now_tick(self):
+        if self.step_ms is None:
+            return int((time.monotonic() - self.t0) * 1000)
+        self._tick += int(self.step_ms)
+        return self._tick
+
     def robot_state(self):
-        now = time.monotonic()
         with self.lock:
-            tick = int((now - self.t0) * 1000) if self.frozen_tick is None else self.frozen_tick
-            q = self.q_sync + self.fn(now - self.t_sync)
+            tick = self._now_tick() if self.frozen_tick is None else self.frozen_tick
+            q = self.q_sync + self.fn(tick * 1e-3 - self.t_sync)
         return {"tick": tick, "t_s": tick * 1e-3, "q": q, "qd": np.zeros(6), "stale_braking": self.stale, "seq": 2 * tick}
+
+    def engine_time(self):
+        with self.lock:
+            return (self._tick if self.step_ms is not None else int((time.monotonic() - self.t0) * 1000)) * 1e-3
 
     def sync_to(self, q_rad):
         q = np.asarray(q_rad, dtype=float)
         if q.shape != (6,) or np.any(q < Q_MIN) or np.any(q > Q_MAX):
             raise ParamError("q_rad", "outside the joint limits")
+        t = self.engine_time()
         with self.lock:
             self.syncs.append((time.monotonic(), q.copy()))
-            self.q_sync, self.t_sync = q.copy(), time.monotonic()
+            self.q_sync, self.t_sync = q.copy(), t
         return {"tick": 0, "q": q.tolist()}
 
     def freeze(self):
         self.frozen_tick = self.robot_state()["tick"]
 
 
-def make(joints=("shoulder_yaw", "elbow"), q0=None, stream=None, fn=None, drives_per_port=1, **drive_kw):
+class TestClock:
+    """An injectable clock for the streamer (and its answer timeouts): monotonic time that can be
+    frozen (``set_rate(0)``), advanced, or run fast (``set_rate(100)``)."""
+
+    __test__ = False
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._real0 = self._base = time.monotonic()
+        self.rate = 1.0
+
+    def _now(self):
+        return self._base + self.rate * (time.monotonic() - self._real0)
+
+    def __call__(self):
+        with self._lock:
+            return self._now()
+
+    def set_rate(self, rate):
+        with self._lock:
+            self._base, self._real0, self.rate = self._now(), time.monotonic(), float(rate)
+
+    def advance(self, dt):
+        with self._lock:
+            self._base += dt
+
+
+def make(joints=("shoulder_yaw", "elbow"), q0=None, stream=None, fn=None, drives_per_port=1, clock=None, step_ms=None,
+         **drive_kw):
     q0_full = np.zeros(6) if q0 is None else np.asarray(q0, float)
     emu = DriveEmulator.for_joints(list(joints), drives_per_port=drives_per_port,
                                    q0_rad=[q0_full[JOINTS.index(j)] for j in joints]).start()
@@ -61,9 +105,9 @@ def make(joints=("shoulder_yaw", "elbow"), q0=None, stream=None, fn=None, drives
     # this shared 2-CPU machine stalls whole processes for up to ~120 ms: tests that are not about
     # timeouts give the answers 300 ms, so only the interlock under test trips
     stream = {"answer_timeout_ms": 300.0, **(stream or {})}
-    cfg = DrivesConfig.from_dict(emu.config_dict(stream=stream, **kw))
-    eng = FakeEngine(fn)
-    return emu, eng, DriveStreamer(cfg, eng)
+    cfg = DrivesConfig.from_dict(emu.config_dict(stream={k: v for k, v in stream.items() if v is not None}, **kw))
+    eng = FakeEngine(fn, step_ms=step_ms)
+    return emu, eng, DriveStreamer(cfg, eng, clock or time.monotonic)
 
 
 @pytest.fixture
@@ -322,27 +366,22 @@ def test_streams_at_200_hz_and_publishes_the_period(rig):
 
 
 def test_a_jump_becomes_a_ramp_at_the_speed_limit(rig):
-    jump_at = [None]
-
-    def fn(t):
-        q = np.zeros(6)
-        if jump_at[0] is not None and t >= jump_at[0]:
-            q[3] = 1.0  # elbow: +1 rad at once
-        return q
-
-    emu, eng, s = rig(fn=fn, max_speed_rad_s=2.0)
+    # the engine's clock advances 5 ms per robot_state(): the ramp is exact however late the stream runs
+    emu, eng, s = rig(fn=lambda t: np.array([0, 0, 0, 1.0 if t >= 0.1 else 0.0, 0, 0]), max_speed_rad_s=2.0, step_ms=5)
+    t_arm = time.monotonic()
     s.arm()
-    time.sleep(0.1)
-    t_jump = time.monotonic()
-    jump_at[0] = t_jump - eng.t_sync
-    assert wait_for(lambda: abs(s.status()["joints"][1]["commanded_rad"] - 1.0) < 1e-9, 2.0), s.status()["last_stop"]
+    assert wait_for(lambda: abs(s.status()["joints"][1]["commanded_rad"] - 1.0) < 1e-9, 3.0), s.status()["last_stop"]
     cfg = s.config.by_joint("elbow")
-    las = [e.arg for e in emu.entries("elbow", "LA", since=t_jump - 0.01)]
+    las = [e.arg for e in emu.entries("elbow", "LA", since=t_arm)]
     steps = np.diff(las)
     assert steps.max() <= cfg.max_speed_rad_s * 0.005 * cfg.counts_per_rad + 1  # never more than v_max x 5 ms
     moving = int((steps > 0).sum())
-    assert moving == pytest.approx(1.0 / (2.0 * 0.005), abs=3)  # 100 cycles: a ramp at 2 rad/s
+    assert moving == pytest.approx(1.0 / (2.0 * 0.005), abs=1)  # 100 cycles: a ramp at 2 rad/s
     assert las[-1] == cfg.counts(1.0)
+    st = s.status()
+    elbow = st["joints"][1]
+    assert 99 <= elbow["clipped_steps"] <= 100 and st["clipped_steps"] == elbow["clipped_steps"]  # every cut step counted
+    assert st["joints"][0]["clipped_steps"] == 0
     assert wait_for(lambda: abs(emu.joint_rad("elbow") - 1.0) < 1e-3, 2.0)  # the drive followed it
 
 

@@ -18,7 +18,8 @@ What a drive does (FAULHABER ASCII protocol, see :mod:`app.drives.protocol`):
   model (peak LPC, continuous LCC) limits the acceleration and sets the OST current bit;
 * optional delay of ``10 / baud`` s per character each way, and a line-speed check: a host that
   opened the port at another baud gets noise, as a real drive would give it;
-* faults to inject: ``mute`` (executes, never answers), ``garbage`` (noise around answers),
+* faults to inject: ``mute`` (executes, never answers; ``mute_from = "V"``: from the first ``V``
+  on, e.g. a drive that dies at the stop), ``garbage`` (noise around answers),
   ``overtemperature`` (error answers, OST bit 7, power stage off), ``blocked`` (the motor cannot
   move: following error), :meth:`DriveEmulator.unplug` (the port vanishes).
 
@@ -107,6 +108,7 @@ class EmulatedDrive:
         self.baud = 115200
         # faults
         self.mute = False
+        self.mute_from: str | None = None  # goes mute on receiving this command (e.g. "V": dies at the stop)
         self.garbage = False
         self.overtemperature = False
         self.overvoltage = False
@@ -297,7 +299,7 @@ class EmulatedDrive:
                 "answer_mode": self.answer_mode, "sp_rpm": self.sp_rpm, "ac": self.ac, "dec": self.dec,
                 "limits": [self.lower_limit, self.upper_limit], "limits_active": self.limits_active,
                 "peak_current_ma": self.peak_current_ma, "cont_current_ma": self.cont_current_ma, "current_ma": self.current_ma,
-                "ost": self.ost(), "faults": {"mute": self.mute, "garbage": self.garbage, "overtemperature": self.overtemperature,
+                "ost": self.ost(), "faults": {"mute": self.mute, "mute_from": self.mute_from, "garbage": self.garbage, "overtemperature": self.overtemperature,
                                               "blocked": self.blocked}}
 
 
@@ -444,6 +446,8 @@ class EmulatedPort:
                         ans = d.execute(cmd, arg)
                     else:
                         ans = ERR_INVALID
+                if d.mute_from is not None and cmd == d.mute_from.upper():
+                    d.mute = True
                 if ans is not None and not d.mute:
                     answers.append((d, ans))
             em._log(LogEntry(time.monotonic(), self.index, raw.decode("ascii", "replace"), node, cmd, arg,
