@@ -177,6 +177,34 @@ def _cmd_replay(args) -> int:
     return 0 if (res.identical or overrides) else 1
 
 
+def _cmd_evaluate(args) -> int:
+    """Every motion x controller headless on the tick clock: DIR/summary.json|md + clearance.png."""
+    import time
+
+    from app.evaluate import evaluate, parse_controllers, select_motions, write_outputs
+    from app.runtime import params as P
+
+    if args.export_motions:
+        from app.sim.motions import export_motions
+
+        paths = export_motions(args.export_motions, select_motions(args.motions, args.only))
+        print(f"wrote {len(paths)} motions to {args.export_motions} (edit them, then --motions {args.export_motions})")
+        if not args.out:
+            return 0
+    if not args.out:
+        print("riskspace evaluate: --out DIR is required (or --export-motions DIR alone)", file=sys.stderr)
+        return 2
+    overrides = P.parse_assignments(args.set or [])
+    motions = select_motions(args.motions, args.only, args.duration)
+    t0 = time.perf_counter()
+    result = evaluate(motions, parse_controllers(args.controllers), args.task, overrides, jobs=args.jobs,
+                      rate_hz=args.rate, progress=not args.quiet)
+    paths = write_outputs(result, args.out)
+    print(paths["md"].read_text())
+    print(f"wrote {paths['json']}, {paths['md']}, {paths['png']} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
 def _write_report(report: dict, path):
     text = json.dumps(report, indent=2)
     print(text)
@@ -204,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="riskspace",
         description="Risk-space virtual impedance control for safe human-robot interaction (Lo, Cheng, Huang).",
     )
-    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{serve,record,replay,calibrate,drives-emulator,reproduce,bench}")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{serve,record,replay,calibrate,drives-emulator,reproduce,bench,evaluate}")
     sp = sub.add_parser("serve", help="run the engine with the web UI (:8080) and the HTTP API (:8000)")
     _add_engine_args(sp)
     sp.add_argument("--drives", help="drives TOML: stream to FAULHABER MCDC drives once armed (UI toggle or POST /api/drives)")
@@ -248,6 +276,19 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--ticks", type=int, default=20000, help="ticks timed on the fast path (default 20000)")
     bp.add_argument("--fast-only", action="store_true", help="skip the numpy and coal reference paths")
     bp.set_defaults(fn=_cmd_bench)
+    ev = sub.add_parser("evaluate", help="safety battery: every human motion x controller headless (DIR/summary.json|md, clearance.png)")
+    ev.add_argument("--motions", metavar="DIR", help="folder of NAME.ndjson skel/1 motions (default: the built-in library)")
+    ev.add_argument("--controllers", metavar="LIST", help="comma-separated, e.g. vic,tj,vl (default: every controller)")
+    ev.add_argument("--task", choices=("triangle", "hold"), default="triangle", help="original controller (default %(default)s)")
+    ev.add_argument("--set", action="append", metavar="NAME=VALUE", help="any parameter of GET /api/params, repeatable")
+    ev.add_argument("--jobs", type=int, default=1, help="motions run in N parallel processes (same results; default 1)")
+    ev.add_argument("--rate", type=float, default=1000.0, help="control loop rate [Hz] (default %(default)s)")
+    ev.add_argument("--only", metavar="NAMES", help="comma-separated motion names (default: all)")
+    ev.add_argument("--duration", type=float, metavar="S", help="cut every motion to its first S seconds")
+    ev.add_argument("--export-motions", metavar="DIR", help="write the motions as NDJSON files into DIR (then exit unless --out)")
+    ev.add_argument("--out", metavar="DIR", help="output folder (created if missing)")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(fn=_cmd_evaluate)
     return ap
 
 

@@ -24,7 +24,7 @@ Motions (:data:`MOTIONS`, :func:`builtin_motions`), ~8-12 s each:
   (``jab_2ms``, 2 m/s), three times, holding each jab 0.4 s.
 * ``limb_in_path`` -- from the front-right, rests the right hand on the triangle's lower-right
   corner (in the task path) for ~6 s.
-* ``lean_over`` -- stands 0.8 m in front and leans the torso 0.75 rad forward over the arm,
+* ``lean_over`` -- stands 0.95 m in front and leans the torso 0.75 rad forward over the arm,
   hands on an imaginary table either side of it, for 4 s.
 * ``two_people`` -- two people walk in from front-left and front-right and reach for the elbow
   and the tool from both sides, twice.
@@ -39,7 +39,7 @@ Motions (:data:`MOTIONS`, :func:`builtin_motions`), ~8-12 s each:
 * ``appear_inside`` -- nobody (empty frames) for 2.5 s, then a person is suddenly tracked with
   the right hand ~0.15 m from the home forearm (inside the 0.25 m buffer) and pushes it 0.12 m
   closer at 0.3 m/s.
-* ``fast_walkby`` -- jogs past at 2 m/s along x = 0.85 m (the near arm swings ~2 cm from the
+* ``fast_walkby`` -- jogs past at 2 m/s along x = 0.90 m (the near arm swings a few cm from the
   tool at the home pose), and back.
 * ``crouch_pedestal`` -- walks to the front-right of the pedestal and crouches there (hips down
   0.45 m, leaning in), reaching for the floor beside the pedestal; the knee comes within
@@ -93,6 +93,7 @@ class Motion:
     description: str
     frames: tuple[SkeletonFrame, ...]
     truth: tuple[SkeletonFrame, ...] | None = field(default=None, repr=False)
+    rejected_lines: int = 0  # lines of the source file refused by the skel/1 parser
 
     @property
     def duration_s(self) -> float:
@@ -107,7 +108,7 @@ class Motion:
         t0 = self.frames[0].t_s if self.frames else 0.0
         keep = tuple(f for f in self.frames if f.t_s - t0 <= duration_s + 1e-9)
         truth = None if self.truth is None else tuple(f for f in self.truth if f.t_s - t0 <= duration_s + 1e-9)
-        return Motion(self.name, self.description, keep, truth)
+        return Motion(self.name, self.description, keep, truth, self.rejected_lines)
 
     def to_ndjson(self) -> str:
         """A header comment (skipped by every reader) and one compact ``skel/1`` line per frame."""
@@ -129,10 +130,11 @@ def export_motions(directory, motions=None) -> list[Path]:
     return [m.write(d / f"{m.name}.ndjson") for m in (motions if motions is not None else builtin_motions())]
 
 
-def load_motion(path, rejects=None) -> Motion:
+def load_motion(path) -> Motion:
     """A motion from an NDJSON file of ``skel/1`` frames (name: the file's stem, or the header's;
-    bad lines are counted in ``rejects`` and skipped, as every file source does)."""
+    bad lines are skipped, as every file source does, and counted in ``rejected_lines``)."""
     from app.runtime.schedule import read_ndjson
+    from app.skeleton.format import RejectCounter
 
     path = Path(path)
     if not path.is_file():
@@ -146,13 +148,14 @@ def load_motion(path, rejects=None) -> Motion:
             description = str(meta.get("description", ""))
         except (ValueError, AttributeError):
             pass
-    frames = tuple(read_ndjson(path, rejects))
+    counter = RejectCounter()
+    frames = tuple(read_ndjson(path, counter))
     if not frames:
         raise ParamError("motions", f"{path}: no valid skel/1 frame")
-    return Motion(name, description or f"frames from {path.name}", frames)
+    return Motion(name, description or f"frames from {path.name}", frames, None, counter.total)
 
 
-def load_motions(directory, rejects=None) -> list[Motion]:
+def load_motions(directory) -> list[Motion]:
     """Every ``*.ndjson`` file of ``directory``, sorted by name."""
     d = Path(directory)
     if not d.is_dir():
@@ -160,7 +163,7 @@ def load_motions(directory, rejects=None) -> list[Motion]:
     files = sorted(d.glob("*.ndjson"))
     if not files:
         raise ParamError("motions", f"{d}: no *.ndjson file")
-    return [load_motion(p, rejects) for p in files]
+    return [load_motion(p) for p in files]
 
 
 # ------------------------------------------------------------------------------ geometry helpers
@@ -399,9 +402,9 @@ def limb_in_path() -> Motion:
 
 
 def lean_over() -> Motion:
-    pos = np.array([0.80, 0.10, 0.0])
+    pos = np.array([0.95, 0.10, 0.0])
     yaw = _facing(pos, (0.0, 0.0))
-    table = {"Right": np.array([0.42, 0.36, 0.86]), "Left": np.array([0.42, -0.22, 0.86])}
+    table = {"Right": np.array([0.45, 0.38, 0.86]), "Left": np.array([0.45, -0.24, 0.86])}
     rest = person_pose(pos, yaw)
 
     def bodies(t):
@@ -409,7 +412,7 @@ def lean_over() -> Motion:
         hands = {side: (1 - s) * rest[_I["Hand" + side]] + s * table[side] for side in ("Right", "Left")}
         return [(1, posture(pos, yaw, lean_rad=0.75 * s, hands=hands))]
 
-    return Motion("lean_over", "stands 0.8 m in front and leans 0.75 rad forward over the arm, hands on a table either "
+    return Motion("lean_over", "stands 0.95 m in front and leans 0.75 rad forward over the arm, hands on a table either "
                   "side of it, for 4 s", _frames(10.0, bodies))
 
 
@@ -479,7 +482,7 @@ def noisy_sensor() -> Motion:
         rng = np.random.default_rng(np.random.SeedSequence([8008, k]))
         if 4.0 <= t < 4.8:  # blackout: the sensor sends nothing
             return None
-        if rng.random() < 0.08:  # a dropped frame
+        if k > 0 and rng.random() < 0.08:  # a dropped frame (never the first: stamps start at 0)
             return None
         bodies = []
         for bid, j in people:
@@ -520,15 +523,15 @@ def appear_inside() -> Motion:
 
 
 def fast_walkby() -> Motion:
-    w1 = _Walk((0.85, -3.0, 0.0), (0.85, 3.0, 0.0), 2.0, t0=0.5, ta=0.6, stride=1.8)
-    w2 = _Walk((0.85, 3.0, 0.0), (0.85, -3.0, 0.0), 2.0, t0=w1.t_end + 1.5, ta=0.6, stride=1.8)
+    w1 = _Walk((0.90, -3.0, 0.0), (0.90, 3.0, 0.0), 2.0, t0=0.5, ta=0.6, stride=1.8)
+    w2 = _Walk((0.90, 3.0, 0.0), (0.90, -3.0, 0.0), 2.0, t0=w1.t_end + 1.5, ta=0.6, stride=1.8)
 
     def bodies(t):
         if t < w1.t_end + 0.75:
             return [(1, w1.pose(t, amp_scale=1.0))]
         return [(1, w2.pose(t, amp_scale=1.0))]
 
-    return Motion("fast_walkby", "jogs past at 2 m/s along x = 0.85 m (the near arm ~2 cm from the tool at home), and back",
+    return Motion("fast_walkby", "jogs past at 2 m/s along x = 0.90 m (the near arm swings a few cm from the tool at home), and back",
                   _frames(10.0, bodies))
 
 

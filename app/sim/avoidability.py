@@ -1,0 +1,403 @@
+"""Is a human motion *physically avoidable* by the arm? Computed from geometry and the arm's
+limits only -- never from what a controller did (DESIGN §8: "claims about safety are numbers
+from a battery of human motions, per controller, with the physically unavoidable cases named
+as such").
+
+The margin is ``m = 0.5 d̄_C`` (0.125 m with the default d̄_C = 0.25 m): a motion is avoidable
+when *some* arm trajectory within the joint limits keeps every robot capsule at least ``m``
+from every bone capsule of every person, at every frame. Two criteria, checked in order:
+
+(a) **Fixed geometry.** Capsules that no joint can move -- found numerically: those whose world
+    end points are the same in every pose (the pedestal ``base_link#0`` and the shoulder sphere
+    ``link1#0``, which sits on joint 1's axis). If any bone capsule comes within ``m`` of one of
+    them, the motion is **unavoidable** (reason: which bone, which robot capsule, when, how
+    close).
+
+(b) **Reachability** (a dynamic program in time over a sampled configuration set):
+
+    * *Reaction onset.* The arm follows its nominal task (the engine's triangle, by position IK
+      warm-started from the home pose, or the home pose for ``hold``) until the first frame in
+      which a person comes within d̄_C of it at its nominal pose -- no controller can act on a
+      person outside its buffer, and the DP must not use foresight before that. The arm's
+      pose at that moment, ``q_on``, starts the search.
+    * *Configurations.* A grid over shoulder yaw, shoulder pitch and elbow centred on ``q_on``
+      (the other three joints stay at ``q_on``'s values: a subset of what the arm can do, so
+      this side of the approximation is conservative), spacing ``h_i = q̇_max,i Δt`` with
+      ``Δt = 0.1 s`` (0.30 / 0.30 / 0.35 rad), inside the joint limits less d̄_J (the
+      controllers keep that buffer too). Poses in self collision (the SRDF's pairs) or under
+      the floor are excluded.
+    * *Transitions.* In one step Δt every joint moves at most one grid cell (``|Δq_i| <=
+      q̇_max,i Δt``: the speed limit). The acceleration limit makes a real arm starting from
+      rest lag a full-speed cell path by ``τ = max_i q̇_max,i / (2 q̈_max,i)`` (25 ms); so a
+      configuration's clearance at step k is its *minimum over every frame in
+      [t_k - Δt/2, t_k + Δt/2 + τ]* (the frame held at the start of the window included: the
+      person stays where last seen until the next frame). Moves between cells are not swept,
+      and lags longer than τ (a full reversal at speed takes 2 q̇_max / q̈_max = 0.1 s) are
+      not modelled: this side is optimistic at the grid's resolution.
+    * *Value.* The bottleneck DP ``V_{k+1}(j) = min(c_{k+1}(j), max_{i ~ j} V_k(i))`` gives the
+      best worst-case clearance any such trajectory keeps; with ``V_0 = c_0(q_on)``. If its
+      maximum falls below ``m`` at some step, the motion is **unavoidable** from then (reason:
+      when, which bone is closest to the best remaining configuration, how close). At step 0
+      that means the person was already within ``m`` of the arm when it entered the buffer
+      (no time to react).
+
+Otherwise the motion is **avoidable**, and ``best_clearance_m`` says by how much (capped at
+``CAP_M``; a motion that never enters the buffer reports its smallest nominal clearance).
+
+Approximation, stated plainly: the configuration set is a coarse 3-D subset (conservative),
+time and cells are sampled (slightly optimistic between samples); the verdict is a physical
+plausibility check at ~0.3 rad / 0.1 s resolution, not a proof. Deterministic: fixed grids,
+numpy/numba arithmetic with no randomness; ~1 s per motion on one core.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from app.errors import ConfigError
+from numba import njit
+
+from app.geometry.distance_numba import segment_distance_pair, segment_distances_numba
+from app.skeleton.frame import NOT_TRACKED
+from app.skeleton.joints import DEFAULT_RADII_M, KINECT_V1_BONES, KINECT_V1_JOINTS
+
+DT_S = 0.1  # DP step [s]
+CAP_M = 0.5  # clearances above this are "far" (bones farther than the arm's reach + CAP are skipped)
+GRID_JOINTS = (0, 1, 3)  # shoulder yaw, shoulder pitch, elbow
+
+_IDX = {n: k for k, n in enumerate(KINECT_V1_JOINTS)}
+_BA = np.array([_IDX[a] for a, _, _ in KINECT_V1_BONES])
+_BB = np.array([_IDX[b] for _, b, _ in KINECT_V1_BONES])
+_BR = np.array([DEFAULT_RADII_M[c] for _, _, c in KINECT_V1_BONES])
+_BNAME = tuple(f"{a}-{b}" for a, b, _ in KINECT_V1_BONES)
+
+
+@dataclass(frozen=True)
+class Avoidability:
+    avoidable: bool
+    criterion: str  # "fixed_geometry" | "reachability" | "" (avoidable)
+    reason: str
+    t_s: float | None  # when the criterion failed (None if avoidable)
+    bone: str | None  # "body<id>:<joint a>-<joint b>"
+    robot_capsule: str | None
+    margin_m: float
+    best_clearance_m: float  # best worst-case clearance achievable (movable links), capped at CAP_M
+    fixed_clearance_m: float  # closest approach to fixed geometry, capped at CAP_M
+    onset_s: float | None  # first frame within d̄_C of the nominal arm (None: never)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        for k in ("t_s", "margin_m", "best_clearance_m", "fixed_clearance_m", "onset_s"):
+            if d[k] is not None:
+                d[k] = round(float(d[k]), 4)
+        return d
+
+
+# ------------------------------------------------------------------------------ people
+def _people(frame):
+    """Bone capsules of every body of a frame: (a (B,3), b (B,3), r (B,), labels). Bones with a
+    not-tracked end are dropped (as the human model does); coordinates in metres, robot frame."""
+    if frame.frame != "robot" or frame.sensor != "kinect_v1":
+        raise ConfigError("avoidability: motions must be kinect_v1 frames in the robot frame")
+    scale = 1e-3 if frame.units == "mm" else 1.0
+    A, B, R, L = [], [], [], []
+    for body in frame.bodies:
+        j = np.asarray(body.joints, float) * scale
+        st = np.asarray(body.state)
+        keep = (st[_BA] != NOT_TRACKED) & (st[_BB] != NOT_TRACKED)
+        A.append(j[_BA[keep]])
+        B.append(j[_BB[keep]])
+        R.append(_BR[keep])
+        L.extend(f"body{body.id}:{_BNAME[i]}" for i in np.flatnonzero(keep))
+    if not A:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), []
+    return np.vstack(A), np.vstack(B), np.concatenate(R), L
+
+
+def _pair_min(ca, cb, cr, pa, pb, pr):
+    """(C, P) surface distances between C robot capsules and P person capsules."""
+    C, P = ca.shape[0], pa.shape[0]
+    res = segment_distances_numba(np.repeat(ca, P, axis=0), np.repeat(cb, P, axis=0), np.repeat(cr, P),
+                                  np.tile(pa, (C, 1)), np.tile(pb, (C, 1)), np.tile(pr, C))
+    return res.d_m.reshape(C, P)
+
+
+@njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
+def _min_dist_kernel(ua, ub, ur, pa, pb, pr, cap, out):
+    """out[u] = min(cap, min over p of the surface distance of capsule u to capsule p), with a
+    bounding-sphere early-out (exact wherever the result is below ``cap``)."""
+    U, P = ua.shape[0], pa.shape[0]
+    for u in range(U):
+        cx = 0.5 * (ua[u, 0] + ub[u, 0])
+        cy = 0.5 * (ua[u, 1] + ub[u, 1])
+        cz = 0.5 * (ua[u, 2] + ub[u, 2])
+        hu = 0.5 * ((ub[u, 0] - ua[u, 0]) ** 2 + (ub[u, 1] - ua[u, 1]) ** 2 + (ub[u, 2] - ua[u, 2]) ** 2) ** 0.5 + ur[u]
+        best = cap
+        for p in range(P):
+            qx = 0.5 * (pa[p, 0] + pb[p, 0])
+            qy = 0.5 * (pa[p, 1] + pb[p, 1])
+            qz = 0.5 * (pa[p, 2] + pb[p, 2])
+            hp = 0.5 * ((pb[p, 0] - pa[p, 0]) ** 2 + (pb[p, 1] - pa[p, 1]) ** 2 + (pb[p, 2] - pa[p, 2]) ** 2) ** 0.5 + pr[p]
+            lb = ((cx - qx) ** 2 + (cy - qy) ** 2 + (cz - qz) ** 2) ** 0.5 - hu - hp
+            if lb >= best:
+                continue
+            d = segment_distance_pair(ua[u, 0], ua[u, 1], ua[u, 2], ub[u, 0], ub[u, 1], ub[u, 2],
+                                      pa[p, 0], pa[p, 1], pa[p, 2], pb[p, 0], pb[p, 1], pb[p, 2], ur[u], pr[p])[0]
+            if d < best:
+                best = d
+        out[u] = best
+
+
+# ------------------------------------------------------------------------------ the arm
+class _Arm:
+    def __init__(self, robot):
+        self.robot = robot
+        rng_free = np.array([[0.0, 0.6, 0.0, 1.2, 0.0, 0.3], [1.0, -0.5, 0.7, -1.0, 0.4, -0.8], [-2.0, 1.2, -1.5, 0.5, -1.0, 1.0]])
+        ends = [self.capsules(q) for q in rng_free]
+        a0, b0 = ends[0][0], ends[0][1]
+        moved = np.zeros(a0.shape[0], dtype=bool)
+        for a, b, _ in ends[1:]:
+            moved |= (np.abs(a - a0).max(axis=1) > 1e-9) | (np.abs(b - b0).max(axis=1) > 1e-9)
+        self.fixed = np.flatnonzero(~moved)
+        self.movable = np.flatnonzero(moved)
+        self.names = robot.capsules.names
+        self.fixed_a, self.fixed_b = a0[self.fixed], b0[self.fixed]
+        self.radius = np.asarray(robot.capsules.radius_m, float)
+
+    def capsules(self, q):
+        kin = self.robot.kinematics(np.asarray(q, float), np.zeros(self.robot.n))
+        a, b = self.robot.capsules_world(kin)
+        return a, b, self.robot.capsules.radius_m
+
+    def ok(self, a, b) -> bool:
+        """No self collision (the SRDF's pairs) and nothing under the floor."""
+        r = self.radius
+        if np.any(np.minimum(a[self.movable, 2], b[self.movable, 2]) - r[self.movable] < 0.0):
+            return False
+        sp = self.robot.capsules.self_pairs
+        if len(sp):
+            i, j = sp[:, 0], sp[:, 1]
+            d = segment_distances_numba(a[i], b[i], r[i], a[j], b[j], r[j]).d_m
+            if np.any(d <= 0.0):
+                return False
+        return True
+
+
+@lru_cache(maxsize=4)
+def _arm():
+    from app.robot.model import RobotModel
+
+    return _Arm(RobotModel())
+
+
+@lru_cache(maxsize=1)
+def _triangle_table():
+    """Nominal poses over one loop of the triangle at 120 Hz, by marching position IK from the
+    home pose (so the branch is always the same)."""
+    from app.sim.motions import nominal_tool_point
+
+    robot = _arm().robot
+    q = robot.q_home_rad.copy()
+    out = []
+    for s in range(540):
+        q = robot.position_ik(nominal_tool_point(s / 120.0), q)
+        out.append(q.copy())
+    return np.array(out)
+
+
+def nominal_q(task: str, t_s: float) -> np.ndarray:
+    """The arm's nominal pose at t: the home pose (``hold``) or the triangle's tool point by
+    position IK warm-started from the home pose (``triangle``; periodic, 4.5 s)."""
+    robot = _arm().robot
+    if task != "triangle":
+        return robot.q_home_rad.copy()
+    from app.sim.motions import nominal_tool_point
+
+    tab = _triangle_table()
+    tm = math.fmod(float(t_s), 4.5)
+    k = int(round(tm * 120.0)) % len(tab)
+    if abs(tm * 120.0 - round(tm * 120.0)) < 1e-9:
+        return tab[k].copy()
+    return robot.position_ik(nominal_tool_point(tm), tab[k])
+
+
+# ------------------------------------------------------------------------------ the analysis
+def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: str = "triangle") -> Avoidability:
+    """Avoidability of a motion (a sequence of ``SkeletonFrame`` in time order; use the
+    noise-free ``Motion.reference_frames``). See the module docstring for the rule."""
+    arm = _arm()
+    robot = arm.robot
+    margin = 0.5 * float(dbar_C_m)
+    frames = [f for f in frames]
+    times = np.array([f.t_s for f in frames], dtype=float)
+    people = [_people(f) for f in frames]
+    R = arm.radius
+    shoulder = arm.fixed_a[-1] if len(arm.fixed) else np.zeros(3)
+
+    # (a) fixed geometry
+    fixed_best, fixed_at = math.inf, None
+    for i, (pa, pb, pr, lab) in enumerate(people):
+        if not len(pr):
+            continue
+        d = _pair_min(arm.fixed_a, arm.fixed_b, R[arm.fixed], pa, pb, pr)
+        k = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[k] < fixed_best:
+            fixed_best, fixed_at = float(d[k]), (i, int(k[0]), int(k[1]))
+        if fixed_best < margin:
+            break
+    fixed_clear = min(fixed_best, CAP_M)
+    if fixed_best < margin:
+        i, c, p = fixed_at
+        cap = arm.names[arm.fixed[c]]
+        bone = people[i][3][p]
+        return Avoidability(False, "fixed_geometry",
+                            f"{bone} comes within {fixed_best:.3f} m of {cap} (fixed: no joint moves it) at t = "
+                            f"{times[i]:.2f} s, < 0.5 d̄_C = {margin:.3f} m",
+                            float(times[i]), bone, cap, margin, min(fixed_best, CAP_M), fixed_clear, None)
+
+    # reaction onset: the first frame within d̄_C of the nominal arm
+    mv = arm.movable
+    onset, nominal_min = None, math.inf
+    for i, (pa, pb, pr, lab) in enumerate(people):
+        if not len(pr):
+            continue
+        a, b, _ = arm.capsules(nominal_q(task, times[i]))
+        d = float(_pair_min(a[mv], b[mv], R[mv], pa, pb, pr).min())
+        if d <= dbar_C_m:
+            onset = i
+            break
+        nominal_min = min(nominal_min, d)
+    if onset is None:
+        best = min(nominal_min, CAP_M)
+        return Avoidability(True, "", f"never within d̄_C = {dbar_C_m:.3f} m of the arm's nominal path "
+                            f"(closest {best:.3f} m); fixed geometry >= {fixed_clear:.3f} m",
+                            None, None, None, margin, best, fixed_clear, None)
+
+    # (b) reachability DP from q_on
+    q_on = nominal_q(task, times[onset])
+    lo = robot.q_min_rad + math.radians(dbar_J_deg)
+    hi = robot.q_max_rad - math.radians(dbar_J_deg)
+    h = robot.v_max_rad_s * DT_S
+    axes = []
+    for j in GRID_JOINTS:
+        kmin = math.ceil((lo[j] - q_on[j]) / h[j] - 1e-9)
+        kmax = math.floor((hi[j] - q_on[j]) / h[j] + 1e-9)
+        kmin, kmax = min(kmin, 0), max(kmax, 0)
+        axes.append(q_on[j] + h[j] * np.arange(kmin, kmax + 1))
+    shape = tuple(len(a) for a in axes)
+    centre = tuple(int(np.argmin(np.abs(a - q_on[j]))) for a, j in zip(axes, GRID_JOINTS))
+    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    Q = np.repeat(q_on[None, :], mesh.shape[0], axis=0)
+    Q[:, list(GRID_JOINTS)] = mesh
+    N, M = Q.shape[0], len(mv)
+    CA, CB = np.empty((N, M, 3)), np.empty((N, M, 3))
+    valid = np.empty(N, dtype=bool)
+    for n in range(N):
+        a, b, _ = arm.capsules(Q[n])
+        CA[n], CB[n] = a[mv], b[mv]
+        valid[n] = arm.ok(a, b)
+    CA, CB = CA.reshape(-1, 3), CB.reshape(-1, 3)
+    CR = np.tile(R[mv], N)
+    # dedupe capsules that coincide across configurations (the upper arm depends on 2 joints)
+    key = np.round(np.hstack([CA, CB]), 9)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    UA, UB = np.ascontiguousarray(uniq[:, :3]), np.ascontiguousarray(uniq[:, 3:])
+    UR = np.zeros(len(uniq))
+    UR[inv] = CR
+
+    def clearance(i):
+        """(N,) clearance of every configuration at frame i (capped at CAP_M)."""
+        pa, pb, pr, _ = people[i]
+        if not len(pr):
+            return np.full(N, CAP_M)
+        d = np.empty(len(UR))
+        _min_dist_kernel(UA, UB, UR, np.ascontiguousarray(pa), np.ascontiguousarray(pb), np.ascontiguousarray(pr),
+                         CAP_M, d)
+        return d[inv].reshape(N, M).min(axis=1)
+
+    cf = {}
+
+    lag = float(np.max(robot.v_max_rad_s[list(GRID_JOINTS)] / (2.0 * robot.a_max_rad_s2[list(GRID_JOINTS)])))
+
+    def c_window(tk):
+        """min over the frames in [tk - Δt/2, tk + Δt/2 + lag] (the frame held at the start included)."""
+        a = max(int(np.searchsorted(times, tk - 0.5 * DT_S, side="right")) - 1, 0)
+        b = int(np.searchsorted(times, tk + 0.5 * DT_S + lag, side="right"))
+        out = np.full(N, CAP_M)
+        for i in range(a, max(b, a + 1)):
+            if i not in cf:
+                cf[i] = clearance(i)
+            np.minimum(out, cf[i], out=out)
+        return out, a, max(b, a + 1)
+
+    t_on = float(times[onset])
+    K = int(math.floor((times[-1] - t_on) / DT_S + 1e-9))
+    start = int(np.ravel_multi_index(centre, shape))
+    c0, _, _ = c_window(t_on)
+    V = np.full(N, -np.inf)
+    V[start] = c0[start]
+    fail_k = 0 if V[start] < margin else None
+    for k in range(1, K + 1):
+        if fail_k is not None:
+            break
+        tk = t_on + k * DT_S
+        ck, _, _ = c_window(tk)
+        G = _dilate(V.reshape(shape)).reshape(-1)
+        V = np.where(valid, np.minimum(ck, G), -np.inf)
+        if V.max() < margin:
+            fail_k = k
+    best = float(V.max())
+    if fail_k is None:
+        return Avoidability(True, "", f"a retreat within the joint limits keeps >= {best:.3f} m (margin "
+                            f"{margin:.3f} m) after the person enters the buffer at t = {t_on:.2f} s; fixed "
+                            f"geometry >= {fixed_clear:.3f} m", None, None, None, margin, min(best, CAP_M),
+                            fixed_clear, t_on)
+    # explain: the best configuration left at the failing step, its closest bone in the window
+    tk = t_on + fail_k * DT_S
+    jb = int(np.argmax(V))
+    _, a, b = c_window(tk)
+    qa, qb, _ = arm.capsules(Q[jb])
+    worst = (math.inf, None, None, None)
+    for i in range(a, b):
+        pa, pb, pr, lab = people[i]
+        if not len(pr):
+            continue
+        d = _pair_min(qa[mv], qb[mv], R[mv], pa, pb, pr)
+        c, p = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[c, p] < worst[0]:
+            worst = (float(d[c, p]), lab[p], arm.names[mv[c]], float(times[i]))
+    dmin, bone, cap, tb = worst
+    if fail_k == 0:
+        why = (f"the person enters the buffer at t = {t_on:.2f} s already within {dmin:.3f} m of {cap} "
+               f"({bone}) -- no time to react (< {margin:.3f} m)")
+    else:
+        why = (f"from t = {tk:.2f} s no pose reachable within the joint speed/acceleration limits since the onset "
+               f"at {t_on:.2f} s keeps {margin:.3f} m: the best keeps {max(best, -1.0):.3f} m ({bone} at {cap}, t = {tb:.2f} s)")
+    return Avoidability(False, "reachability", why, float(tk), bone, cap, margin, max(min(best, CAP_M), -1.0),
+                        fixed_clear, t_on)
+
+
+def _dilate(V: np.ndarray) -> np.ndarray:
+    """Max over the 3x3x3 (Chebyshev) neighbourhood, edges not wrapped."""
+    out = V.copy()
+    for ax in range(V.ndim):
+        src = out.copy()
+        sl_lo = [slice(None)] * V.ndim
+        sl_hi = [slice(None)] * V.ndim
+        sl_lo[ax], sl_hi[ax] = slice(0, -1), slice(1, None)
+        np.maximum(out[tuple(sl_lo)], src[tuple(sl_hi)], out=out[tuple(sl_lo)])
+        np.maximum(out[tuple(sl_hi)], src[tuple(sl_lo)], out=out[tuple(sl_hi)])
+    return out
+
+
+def analyse_motion(motion, **kw) -> Avoidability:
+    """:func:`analyse` on a :class:`~app.sim.motions.Motion`'s noise-free frames."""
+    return analyse(motion.reference_frames, **kw)
+
+
+__all__ = ["Avoidability", "analyse", "analyse_motion", "nominal_q", "DT_S", "CAP_M"]
