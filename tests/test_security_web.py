@@ -449,3 +449,242 @@ def test_serve_on_loopback_still_needs_the_token_to_arm(tmp_path):
         assert f"RISKSPACE_TOKEN={TOKEN}" in out
     finally:
         proc.kill()
+
+
+# ---------------------------------------------------------------------------- in a real browser
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture(scope="module")
+def browser_ui(tmp_path_factory):
+    """A loopback UI (changes open, arming needs the token) and its API, fake drives, Chromium."""
+    from pathlib import Path
+    import shutil
+
+    from tests.test_ui import ARGS, CHROMIUM, FakeDrives
+
+    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+        pytest.skip(f"browser tests need Debian's Chromium at {CHROMIUM}")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    from app.ui.app import UiServer
+
+    eng = Engine(EngineConfig(rate_hz=200, realtime=True, scenario="exp2", source="sim:exp2"))
+    eng.start()
+    drives = FakeDrives(list(eng.robot.joint_names))
+    clock = FakeClock()
+    api = ApiServer(create_app(eng, tmp_path_factory.mktemp("rec"), drives=drives, arm_token=TOKEN), "127.0.0.1", 0).start()
+    ui = UiServer(eng, host="127.0.0.1", port=0, token=TOKEN, drives=drives, api_url=api.url, clock=clock)
+    pw = sync_api.sync_playwright().start()
+    browser = pw.chromium.launch(executable_path=CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium"),
+                                 headless=True, args=ARGS)
+    try:
+        yield {"engine": eng, "ui": ui, "api": api, "drives": drives, "clock": clock, "browser": browser}
+    finally:
+        browser.close()
+        pw.stop()
+        ui.stop()
+        api.stop()
+        eng.stop()
+
+
+def _foreign_site(html: str):
+    """Serve ``html`` from another origin (another loopback port) — the attacker's page."""
+    import http.server
+    import threading
+
+    class H(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802
+            body = html.encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *a):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), H)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv
+
+
+def test_a_page_on_another_origin_cannot_reach_the_ui_or_the_api(browser_ui):
+    ui, api, eng = browser_ui["ui"], browser_ui["api"], browser_ui["engine"]
+    scen = eng.scenario_name
+    other = "reach" if scen != "reach" else "walkby"
+    page_html = f"""<html><body><script>
+      window.result = {{opened: false, closed: false}};
+      const ws = new WebSocket("ws://127.0.0.1:{ui.port}", ["{SUBPROTOCOL}"]);
+      ws.onopen = () => {{ window.result.opened = true; }};
+      ws.onmessage = () => {{ window.result.message = true; }};
+      ws.onclose = () => {{ window.result.closed = true; }};
+      // a simple (no preflight) cross-site POST, as in the issue
+      fetch("{api.url}/api/scenario", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}},
+            body: JSON.stringify({{name: "{other}"}})}}).catch(() => null).then(() => {{ window.result.posted = true; }});
+      fetch("{api.url}/api/skeleton", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}},
+            body: "{{}}"}}).catch(() => null).then(() => {{ window.result.posted2 = true; }});
+    </script></body></html>"""
+    site = _foreign_site(page_html)
+    rejects = eng.rejects.total
+    try:
+        page = browser_ui["browser"].new_page()
+        page.goto(f"http://localhost:{site.server_address[1]}/")
+        page.wait_for_function("window.result.closed && window.result.posted && window.result.posted2", timeout=20_000)
+        res = page.evaluate("window.result")
+        assert res["opened"] is False and "message" not in res
+        page.close()
+    finally:
+        site.shutdown()
+    assert eng.scenario_name == scen and eng.rejects.total == rejects  # nothing reached the engine
+
+
+def _open_dialog(page, ui):
+    from tests.test_ui import _tab
+
+    _tab(page, "Drives")
+    page.locator(f'[id="{ui.element_id(ui.drive_panel.toggle)}"]').dispatch_event("click")
+    dialog = page.get_by_role("dialog")
+    dialog.get_by_text("Stream to the drives?").wait_for(timeout=15_000)
+    return dialog
+
+
+def _new_page(browser_ui):
+    ui = browser_ui["ui"]
+    page = browser_ui["browser"].new_page(viewport={"width": 1600, "height": 1000})
+    page.goto(f"http://127.0.0.1:{ui.port}/?fixedDpr=0.5")
+    page.wait_for_selector("text=closest person", timeout=20_000)
+    return page
+
+
+def test_loopback_arming_is_one_click_with_the_offered_token(browser_ui):
+    from tests.test_ui import _wait
+
+    ui, drives = browser_ui["ui"], browser_ui["drives"]
+    page = _new_page(browser_ui)
+    try:
+        dialog = _open_dialog(page, ui)
+        token = dialog.locator("input").first
+        assert token.input_value() == TOKEN  # offered: a same-origin browser on this computer
+        assert drives.calls == []
+        dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
+        assert _wait(lambda: drives.calls == ["arm"]), drives.calls
+        dialog.wait_for(state="detached", timeout=15_000)
+        page.get_by_role("button", name="STOP").dispatch_event("click")
+        assert _wait(lambda: "estop" in drives.calls), drives.calls
+    finally:
+        page.close()
+        drives.calls.clear()
+
+
+def test_a_wrong_token_arms_nothing(browser_ui):
+    ui, drives = browser_ui["ui"], browser_ui["drives"]
+    page = _new_page(browser_ui)
+    try:
+        dialog = _open_dialog(page, ui)
+        token = dialog.locator("input").first
+        token.fill("wrong", force=True)
+        dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
+        dialog.get_by_text("wrong token").wait_for(timeout=15_000)
+        assert drives.calls == [] and not drives.armed
+    finally:
+        page.close()
+
+
+def test_the_confirmation_expires_after_30_s(browser_ui):
+    from tests.test_ui import _wait
+
+    ui, drives, clock = browser_ui["ui"], browser_ui["drives"], browser_ui["clock"]
+    page = _new_page(browser_ui)
+    try:
+        dialog = _open_dialog(page, ui)
+        assert len([c for c in ui.drive_panel.confirmations.values() if c is not None]) == 1
+        clock.t += 29.0
+        ui.drive_panel.expire()
+        assert len(ui.drive_panel.confirmations) == 1  # not yet
+        clock.t += 2.0
+        ui.drive_panel.expire()
+        assert ui.drive_panel.confirmations == {}
+        dialog.wait_for(state="detached", timeout=15_000)
+        assert drives.calls == []
+        # a stale Arm press (a dialog opened 31 s ago, clicked now) arms nothing either
+        dialog = _open_dialog(page, ui)
+        clock.t += 31.0
+        dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
+        assert _wait(lambda: ui.drive_panel.confirmations == {})
+        assert drives.calls == []
+    finally:
+        page.close()
+
+
+def test_the_confirmation_goes_with_its_browser(browser_ui):
+    """An attacker's (or anyone's) open dialog never blocks arming from another browser, and it is
+    dropped when its browser disconnects."""
+    from tests.test_ui import _wait
+
+    ui, drives = browser_ui["ui"], browser_ui["drives"]
+    first, second = _new_page(browser_ui), _new_page(browser_ui)
+    try:
+        _open_dialog(first, ui)
+        (cid_first,) = [cid for cid, c in ui.drive_panel.confirmations.items() if c is not None]
+        dialog = _open_dialog(second, ui)  # its own dialog, while the first is open
+        assert len(ui.drive_panel.confirmations) == 2
+        first.close()
+        assert _wait(lambda: cid_first not in ui.drive_panel.confirmations, 15.0)
+        dialog.get_by_role("button", name="Arm and stream").dispatch_event("click")
+        assert _wait(lambda: drives.calls == ["arm"]), drives.calls
+        second.get_by_role("button", name="STOP").dispatch_event("click")
+        assert _wait(lambda: not drives.armed)
+    finally:
+        for p in (first, second):
+            if not p.is_closed():
+                p.close()
+        drives.calls.clear()
+
+
+def test_run_controls_refuse_while_armed(browser_ui):
+    from tests.test_ui import _tab, _wait
+
+    ui, eng, drives = browser_ui["ui"], browser_ui["engine"], browser_ui["drives"]
+    page = _new_page(browser_ui)
+    drives.armed = True
+    try:
+        ui.monitor.refresh()
+        tick0 = eng.snapshot().get("tick")
+        _tab(page, "Run")
+        page.get_by_role("button", name="reset").dispatch_event("click")
+        page.get_by_text("reset: the drives are armed — disarm first").first.wait_for(timeout=15_000)
+        _tab(page, "Tune")
+        ctrl = ui.tuning.controls["controller"]
+        before = eng.params["controller"]
+        ui.tuning.change({"controller": "tj" if before != "tj" else "vic"}, client=None, event=type("E", (), {"client_id": 0})())
+        assert _wait(lambda: "disarm first" in page.inner_text("body"))
+        assert eng.params["controller"] == before and ctrl.value == before
+        assert eng.snapshot().get("tick") >= tick0  # the run went on: no reset
+    finally:
+        drives.armed = False
+        ui.monitor.refresh()
+        page.close()
+
+
+def test_token_is_offered_only_to_a_browser_on_this_computer(browser_ui, monkeypatch):
+    from app.ui import guard
+
+    ui = browser_ui["ui"]
+    client = type("C", (), {"client_id": 99})()
+    own = f"http://127.0.0.1:{ui.port}"
+    for info, offered in (({"address": "127.0.0.1", "origin": own}, True),
+                          ({"address": "::1", "origin": f"http://localhost:{ui.port}"}, True),
+                          ({"address": "192.168.1.7", "origin": own}, False),  # another computer
+                          ({"address": "127.0.0.1", "origin": None}, False),  # not a page
+                          ({"address": "127.0.0.1", "origin": "http://ops.example:9999"}, False),
+                          ({"address": "127.0.0.1", "origin": "http://127.0.0.1:1"}, False),
+                          ({}, False)):
+        monkeypatch.setattr(guard, "peer", lambda server, cid, info=info: info)
+        assert (ui._offer_token(client) == TOKEN) is offered, info
+        assert offered or ui._offer_token(client) == ""
