@@ -20,6 +20,8 @@ from collections import Counter
 import numpy as np
 
 from app.control.impedance import VICParams, VirtualImpedance
+from app.control.limits import JointLimits
+from app.control.ssm import SSMParams
 from app.control.tasks import CartesianImpedance
 from app.control.tick import ControlTick
 from app.control.trajectory import triangle
@@ -42,11 +44,17 @@ def standard_scene(robot: RobotModel):
     return q0, obstacles, task
 
 
-def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, warmup: int = 200) -> dict:
+def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, warmup: int = 200,
+              bounded: bool = True) -> dict:
+    """``bounded``: the engine's tick (joint-limit box with prioritised saturation, and SSM);
+    otherwise the paper's law with the uniform acceleration bound."""
     robot = RobotModel()
     q, obstacles, task = standard_scene(robot)
     vic = VirtualImpedance(VICParams(), engine="numpy" if engine != "numba" else "numba")
-    tick = ControlTick(robot, vic, task, RiskParams())
+    if bounded:
+        tick = ControlTick(robot, vic, task, RiskParams(), limits=JointLimits.of_robot(robot), ssm=SSMParams())
+    else:
+        tick = ControlTick(robot, vic, task, RiskParams())
     tick.risk_space.engine = engine
     if engine != "numba":
         task = _numpy_task(task)
@@ -76,6 +84,7 @@ def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, war
     med = float(np.median(us))
     return {
         "engine": engine,
+        "mode": "bounded+ssm" if bounded else "paper",
         "ticks": int(ticks),
         "median_us": med,
         "p99_us": float(np.percentile(us, 99)),
@@ -101,10 +110,10 @@ def _numpy_task(task: CartesianImpedance):
 
 
 def format_report(results: list[dict]) -> str:
-    lines = [f"{'engine':8s} {'median':>9s} {'p99':>9s} {'ticks/s':>10s}  20 kHz?"]
+    lines = [f"{'engine':8s} {'mode':12s} {'median':>9s} {'p99':>9s} {'ticks/s':>10s}  20 kHz?"]
     for r in results:
         lines.append(
-            f"{r['engine']:8s} {r['median_us']:7.1f}us {r['p99_us']:7.1f}us {r['ticks_per_s']:10.0f}  "
+            f"{r['engine']:8s} {r['mode']:12s} {r['median_us']:7.1f}us {r['p99_us']:7.1f}us {r['ticks_per_s']:10.0f}  "
             f"{'yes' if r['meets_20kHz'] else 'no'}"
         )
     r0 = results[0]

@@ -29,7 +29,7 @@ def _cmd_reproduce(args) -> int:
 def _cmd_bench(args) -> int:
     from app.bench import format_report, run_bench
 
-    results = [run_bench("numba", ticks=args.ticks)]
+    results = [run_bench("numba", ticks=args.ticks), run_bench("numba", ticks=args.ticks, bounded=False)]
     if not args.fast_only:
         results.append(run_bench("numpy", ticks=max(200, args.ticks // 20)))
         results.append(run_bench("coal", ticks=max(100, args.ticks // 100)))
@@ -54,8 +54,14 @@ def _engine_from_args(args, realtime: bool, process: bool = False):
     camera = None
     if getattr(args, "camera", None):
         camera = tuple(map(tuple, load_extrinsics(Path(args.camera)).tolist()))
+    limits = None
+    if getattr(args, "drives", None):  # the drives file's limits where they are tighter than the DH file's
+        from app.drives.config import DrivesConfig
+
+        limits = tuple(tuple(map(float, a)) for a in DrivesConfig.load(Path(args.drives)).joint_limits(missing="nan"))
     cfg = EngineConfig(rate_hz=args.rate, realtime=realtime, seed=args.seed, scenario=scenario, source=source,
-                       camera_T_robot=camera, stale_after_s=args.stale_after, noise_m=args.noise, latency_s=args.latency)
+                       camera_T_robot=camera, stale_after_s=args.stale_after, noise_m=args.noise, latency_s=args.latency,
+                       joint_limits=limits)
     if process:  # the live loop gets its own interpreter (see app.runtime.process)
         from app.runtime.process import EngineProcess
 
@@ -130,17 +136,28 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_record(args) -> int:
+    """Headless by default: a simulated person or a file's frames are applied at the ticks of their
+    time stamps and the loop runs as fast as the CPU allows, so the same command gives the same
+    recording and report on any machine (``--realtime``: wall-clock pacing). Live sockets (udp,
+    osc) are real time by nature."""
     import time
 
     out = Path(args.out)
     if out.suffix != ".mcap":
         out = out.with_suffix(".mcap")
-    simulated = args.source.startswith("sim:")
-    engine = _engine_from_args(args, realtime=not simulated)
-    src = None if simulated else _attach_source(engine, args.source)
+    live = args.source.startswith(("udp:", "osc:"))
+    realtime = live or args.realtime
+    engine = _engine_from_args(args, realtime=realtime)
+    src = None
+    if realtime and not args.source.startswith("sim:"):
+        src = _attach_source(engine, args.source)
+    elif args.source.startswith("file:"):
+        from app.runtime.schedule import FrameSchedule
+
+        engine.set_schedule(FrameSchedule.from_ndjson(args.source[5:], engine.dt_s, engine.k, engine.rejects))
     n = int(round(args.duration * args.rate))
     engine.start_recording(out)
-    if simulated:
+    if not realtime:
         from tqdm import tqdm
 
         with tqdm(total=n, unit="tick", unit_scale=True, desc="record", mininterval=0.5, disable=args.quiet) as bar:
@@ -253,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--out", required=True, help="the recording, RUN.mcap")
     rc.add_argument("--report", help="also write the report JSON here")
     rc.add_argument("--quiet", action="store_true", help="no progress bar")
+    rc.add_argument("--realtime", action="store_true",
+                    help="pace the run by the wall clock (default: ticks are the clock and the run goes as fast as the CPU allows)")
     rc.set_defaults(fn=_cmd_record)
 
     rr = sub.add_parser("replay", help="re-run the controller on a recording (bit for bit), or answer what-if with --set")

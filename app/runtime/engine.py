@@ -31,7 +31,7 @@ import numpy as np
 from app.control.baselines import TransposeJacobian, VelocityLevel
 from app.control.impedance import VirtualImpedance
 from app.control.regions import REGION_INDEX, REGION_WORDS, REGIONS
-from app.control.safety import hold_command
+from app.control.limits import JointLimits
 from app.control.tasks import CartesianImpedance, JointImpedance
 from app.control.tick import ControlTick
 from app.control.trajectory import triangle
@@ -49,6 +49,8 @@ SNAPSHOT_HZ = 30.0
 STATE_RECORD_HZ = 100.0
 SKELETON_HZ = 30.0
 ACTIONS = ("start", "pause", "reset", "step")
+MAX_STEPS = 10_000  # per "step" command (the API answers 422 beyond)
+STEP_CHUNK = 50  # ticks advanced per loop iteration while stepping: the loop keeps answering commands
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,9 @@ class EngineConfig:
     autostart: bool = True
     noise_m: float = 0.0  # simulated sensor: Gaussian joint noise [m]
     latency_s: float = 0.0  # simulated sensor: the frame at t shows the pose at t - latency
+    #: tighter joint limits (q_min, q_max, v_max, a_max tuples, NaN = the DH file's), e.g. the
+    #: drives file's: the engine enforces the tighter of these and the DH file's
+    joint_limits: tuple | None = None
 
     def __post_init__(self):
         if not (isinstance(self.rate_hz, (int, float)) and 10.0 <= self.rate_hz <= 50_000.0):
@@ -77,6 +82,9 @@ class Engine:
         self.robot = robot or RobotModel()
         self.dt_s = 1.0 / self.config.rate_hz
         self.params = P.apply_changes(P.defaults(), params or {})
+        self.limits = JointLimits.of_robot(self.robot)
+        if self.config.joint_limits is not None:
+            self.limits = self.limits.tighter(*self.config.joint_limits)
         self.rejects = RejectCounter()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # (frame, source label) from sources
         self._cmds: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done Event, result holder)
@@ -88,6 +96,8 @@ class Engine:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.replaying = False  # replay feeds recorded frames; no scenario, no live inbox
+        self._schedule = None  # FrameSchedule: a file's frames applied at the ticks of their stamps (headless)
+        self._schedule_i = 0
         self._iter = 0
         self._worker = None  # SkeletonWorker while the real-time loop runs
         self._publisher = None
@@ -116,13 +126,17 @@ class Engine:
         self.k = 0
         self.q = self._home.copy()
         self.qd = np.zeros(self.robot.n)
-        self.report_acc = ReportAccumulator(self.dt_s)
+        self.report_acc = ReportAccumulator(self.dt_s, self.limits.v_max_rad_s, self.limits.a_max_rad_s2)
+        self.task_phase_s = 0.0  # the task's phase: advances at the SSM speed scale (app.control.ssm)
+        self._ssm_scale = 1.0
         self._frames_applied = 0
         self._last_frame_tick = None
         self._loop_stats = _LoopStats()
         self._fault = None
         self._stale_braking = False
         self._last_res = None
+        self._schedule_i = 0
+        self._steps_left = 0
 
     def _rebuild_controller(self):
         p = self.params
@@ -139,7 +153,7 @@ class Engine:
         else:
             ctrl = VelocityLevel(K_x=p["K_x"])
         old = self._tick
-        self._tick = ControlTick(robot, ctrl, task, P.risk_params(p))
+        self._tick = ControlTick(robot, ctrl, task, P.risk_params(p), limits=self.limits, ssm=P.ssm_params(p))
         if old is not None:  # keep the pair tables (and warm caches) across rebuilds
             self._tick.risk_space = old.risk_space
 
@@ -187,8 +201,8 @@ class Engine:
         if action == "step":
             if steps is None:
                 steps = 1
-            if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 1_000_000:
-                raise ParamError("steps", f"must be an integer in [1, 1000000], got {steps!r}")
+            if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= MAX_STEPS:
+                raise ParamError("steps", f"must be an integer in [1, {MAX_STEPS}], got {steps!r}")
 
         def apply():
             self._command(action, steps)
@@ -207,6 +221,12 @@ class Engine:
             return {"scenario": name}
 
         return self.submit(apply)
+
+    def set_schedule(self, schedule) -> None:
+        """Headless runs: apply ``schedule``'s frames at their ticks (app.runtime.schedule), so
+        the run is a function of the file, never of the machine's load."""
+        self._schedule, self._schedule_i = schedule, 0
+        self.simulated_person = False
 
     def push_frame(self, frame, source: str = "api") -> None:
         """Called by sources (any thread): the frame is applied at the next tick."""
@@ -243,6 +263,12 @@ class Engine:
 
     def report(self) -> dict:
         return self.report_acc.report(self.rejects.total)
+
+    def last_tick_summary(self) -> tuple[float, float, float, float] | None:
+        """``(min obstacle distance [m], min self distance [m], ||r_+||, tracking error [m])`` of
+        the newest tick (None before the first, or while braking on stale tracking). Headless
+        readers (evaluate) sample it between ``run_ticks`` calls."""
+        return None if self._last_res is None else self._last_res.summary()
 
     # recording
     def start_recording(self, path) -> dict:
@@ -308,7 +334,7 @@ class Engine:
         self.warmup()
         self._stop.clear()
         if self.config.realtime:
-            self._worker = SkeletonWorker(self.human, self._inbox, self.rejects)
+            self._worker = SkeletonWorker(self.human, self._inbox, self.rejects, lambda: self.k * self.dt_s)
             self._worker.start()
             self._publisher = _Publisher(self)
             self._publisher.start()
@@ -373,14 +399,18 @@ class Engine:
             self.running = True
         elif action == "pause":
             self.running = False
+            self._steps_left = 0
         elif action == "reset":
             self._reset_state()
             self.running = False
         elif action == "step":
             self.running = False
             self._record("/commands", {"action": action, "arg": arg})
-            for _ in range(int(arg)):
-                self._advance()
+            if self.loop_alive:  # the loop advances them a chunk per iteration, answering commands between
+                self._steps_left = int(arg)
+            else:
+                for _ in range(int(arg)):
+                    self._advance()
             return
         elif action == "scenario":
             self._load_scenario(arg)
@@ -392,6 +422,11 @@ class Engine:
         self._iter += 1
         if self.running:
             self._advance()
+        elif self._steps_left > 0:
+            n = min(self._steps_left, STEP_CHUNK)
+            self._steps_left -= n
+            for _ in range(n):
+                self._advance()
         else:  # paused: the arm holds still; say so to 200 Hz readers (the drives' watchdog) and the UI
             self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
             if self._iter % max(1, int(round(1.0 / (SNAPSHOT_HZ * self.dt_s)))) == 0:
@@ -405,19 +440,27 @@ class Engine:
         obstacles = self._obstacles
         live_stale = not self.simulated_person and self._is_stale(k)  # simulated people are never stale
         if live_stale:
-            qdd = hold_command(self.qd, self.robot.a_max_rad_s2, dt)
+            qdd = self._tick.brake(self.q, self.qd, dt)
             res = None
             self._stale_braking = True
         else:
             self._stale_braking = False
-            res = self._tick(self.q, self.qd, obstacles, t, dt)
+            res = self._tick(self.q, self.qd, obstacles, self.task_phase_s, dt, self._ssm_scale)
             qdd = res.qdd_rad_s2
         qd_before = self.qd
-        self.q, self.qd = integrate(self.q, self.qd, qdd, dt, self.robot.q_min_rad, self.robot.q_max_rad)
+        self.q, self.qd = integrate(self.q, self.qd, qdd, dt, self.limits.q_min_rad, self.limits.q_max_rad)
+        acc = self.report_acc
         if res is not None:
-            self.report_acc.add(REGION_INDEX[res.region], res.summary(), qd_before, qdd, res.fault is not None)
+            summary = res.summary()
+            acc.add(REGION_INDEX[res.region], summary, qd_before, qdd, res.fault is not None)
+            ssm = res.ssm
+            self.task_phase_s += self._ssm_scale * dt  # the scale this tick's task ran at
+            self._ssm_scale = ssm.scale
+            acc.add_safety(self.qd, qdd, summary[0], self.params["dbar_C_m"], ssm.margin_m, res.saturated)
         else:
-            self.report_acc.add(0, (np.inf, np.inf, 0.0, float("nan")), qd_before, qdd, True)
+            acc.add(0, (np.inf, np.inf, 0.0, float("nan")), qd_before, qdd, True)
+            self._ssm_scale = 0.0  # braking: the task holds its phase
+            acc.add_safety(self.qd, qdd, np.inf, self.params["dbar_C_m"], np.inf, False)
         self.k = k + 1
         self._last_res = res
         self.state_out.write(self.k, self.k * dt, self.q, self.qd, self._stale_braking)
@@ -448,6 +491,10 @@ class Engine:
             return
         if want_sim:
             self._apply_frame(self._scenario.frame_at(t, self._robot_points()), "sim")
+        if self._schedule is not None:
+            self._schedule_i, due = self._schedule.due(self._schedule_i, self.k)
+            for frame in due:
+                self._apply_frame(frame, self._schedule.source)
         while True:
             try:
                 frame, src = self._inbox.get_nowait()
@@ -498,6 +545,9 @@ class Engine:
             "tick": self.k,
             "q": self.q.tolist(),
             "qd": self.qd.tolist(),
+            "task_phase_s": self.task_phase_s,
+            "ssm_scale": self._ssm_scale,
+            "joint_limits": self.limits.to_json(),
             "running": self.running,
         }
 
@@ -532,6 +582,7 @@ class Engine:
             "t_s": t,
             "tick": k,
             "running": self.running,
+            "stepping": self._steps_left,
             "controller": self.params["controller"],
             "task": self.params["task"],
             "scenario": self.scenario_name,
@@ -560,7 +611,10 @@ class Engine:
                 psi=out.psi.tolist(),
                 b_f=out.b_f,
                 saturated=out.saturated,
+                saturation=out.saturation.to_json(self.robot.joint_names),
                 fault=out.fault,
+                ssm_margin_m=_finite(res.ssm.margin_m),
+                ssm_scale=res.ssm.scale,
             )
             if risk is not None:
                 caps = self.robot.capsules
@@ -580,7 +634,7 @@ class Engine:
                 snap.update(tool_m=task.x_m.tolist(), target_m=task.ref.x_m.tolist(), tracking_error_m=task.tracking_error_m)
         else:
             snap.update(region="S_o", region_words="stopped: no fresh skeleton" if stale_braking else REGION_WORDS["S_o"],
-                        sigma=[], sigma_min=None, psi=[], fault=None)
+                        sigma=[], sigma_min=None, psi=[], fault=None, ssm_margin_m=None, ssm_scale=0.0 if stale_braking else 1.0)
         self._snapshot = snap
 
 
@@ -623,8 +677,9 @@ class SkeletonWorker:
     """Runs the human model on incoming frames (and generates the simulated person's frames)
     beside the loop, so the 30 Hz skeleton work never lands inside a 1 ms tick."""
 
-    def __init__(self, human, inbox: queue.SimpleQueue, rejects):
+    def __init__(self, human, inbox: queue.SimpleQueue, rejects, now_s):
         self.human = human
+        self._now_s = now_s  # the loop's tick time: the filter and staleness run on one clock
         self._inbox = inbox  # (frame, source) from sources, or (_SIM, (scenario, t, points))
         self._rejects = rejects
         self._out: queue.SimpleQueue = queue.SimpleQueue()
@@ -651,7 +706,7 @@ class SkeletonWorker:
 
     def _process(self, frame, source):
         try:
-            self._out.put((frame, source, self.human.update(frame, time.monotonic())))
+            self._out.put((frame, source, self.human.update(frame, self._now_s())))
         except FrameError as exc:
             self._rejects.reject(exc)
 

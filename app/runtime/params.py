@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.control.impedance import VICParams
+from app.control.ssm import HUMAN_SPEEDS, SSMParams
 from app.errors import ParamError
 from app.risk.shaping import PHI_PRESETS, PSI_PRESETS
 from app.risk.space import RiskParams
@@ -51,6 +52,11 @@ SPECS: dict[str, Spec] = {
     "B_x": Spec("float", 6.3246, 0.01, 1e3, unit="1/s", help="Cartesian task damping (critically damped with K_x = 10)"),
     "K_q": Spec("float", 25.0, 0.0, 1e4, unit="1/s^2", help="joint task stiffness (task 'hold')"),
     "B_q": Spec("float", 10.0, 0.01, 1e3, unit="1/s", help="joint task damping (task 'hold')"),
+    "ssm": Spec("bool", True, help="speed and separation monitoring (ISO/TS 15066 5.5.4): slow the task as the protective separation margin shrinks"),
+    "ssm_reaction_s": Spec("float", 0.1, 0.0, 2.0, unit="s", help="SSM: reaction time T_r (sensor frame + filter + loop)"),
+    "ssm_uncertainty_m": Spec("float", 0.05, 0.0, 1.0, unit="m", help="SSM: C + Z_d + Z_r (intrusion and position uncertainties)"),
+    "ssm_band_m": Spec("float", 0.15, 0.001, 2.0, unit="m", help="SSM: margin over which the task speed goes from full to zero"),
+    "ssm_human_speed": Spec("choice", "measured", choices=HUMAN_SPEEDS, help="SSM: v_h from the filtered bone speeds, or ISO 13855's 1.6 m/s"),
 }
 
 
@@ -95,6 +101,7 @@ def apply_changes(current: dict, changes: dict) -> dict:
         new[name] = validate_one(name, value)
     risk_params(new)  # cross-checks by the owners of the maths
     vic_params(new)
+    ssm_params(new)
     return new
 
 
@@ -118,6 +125,13 @@ def risk_params(p: dict) -> RiskParams:
 
 def vic_params(p: dict) -> VICParams:
     return VICParams(k_r=p["k_r"], b_r=p["b_r"], sigma_thre=p["sigma_thre"], psi=p["psi"], qd_thre_rad_s=p["qd_thre_rad_s"])
+
+
+def ssm_params(p: dict) -> SSMParams | None:
+    """The SSM settings, None when switched off."""
+    s = SSMParams(reaction_s=p["ssm_reaction_s"], uncertainty_m=p["ssm_uncertainty_m"], band_m=p["ssm_band_m"],
+                  human_speed=p["ssm_human_speed"])
+    return s if p["ssm"] else None
 
 
 def describe() -> dict:

@@ -35,7 +35,7 @@ def make_engine(rec: RecordingData, overrides: dict | None = None) -> Engine:
     cfg = EngineConfig(
         rate_hz=meta["rate_hz"], realtime=False, seed=meta.get("seed", 0), scenario=None,
         source=f"replay of {meta.get('source')}", stale_after_s=meta.get("stale_after_s", 0.2),
-        camera_T_robot=meta.get("camera_T_robot"), autostart=True,
+        camera_T_robot=meta.get("camera_T_robot"), autostart=True, joint_limits=_limits(meta.get("joint_limits")),
     )
     eng = Engine(cfg, params)
     eng.replaying = True
@@ -44,8 +44,17 @@ def make_engine(rec: RecordingData, overrides: dict | None = None) -> Engine:
     eng.k = int(meta.get("tick", 0))
     eng.q = np.array(meta["q"], float)
     eng.qd = np.array(meta["qd"], float)
+    eng.task_phase_s = float(meta.get("task_phase_s", eng.k * eng.dt_s))
+    eng._ssm_scale = float(meta.get("ssm_scale", 1.0))
     eng.running = True
     return eng
+
+
+def _limits(js: dict | None):
+    """The limits the recorded run enforced (older recordings: the DH file's)."""
+    if not js:
+        return None
+    return tuple(tuple(js[k]) for k in ("q_min_rad", "q_max_rad", "v_max_rad_s", "a_max_rad_s2"))
 
 
 def apply_event(eng: Engine, topic: str, m: dict, overrides: dict) -> None:

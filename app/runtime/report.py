@@ -12,12 +12,25 @@ REPORT_FIELDS = (
     "duration_s", "ticks", "min_distance_m", "collisions", "max_risk_norm", "time_in_region_s",
     "region_switches", "tracking_error_rms_m", "max_tracking_error_m", "max_joint_speed_rad_s",
     "max_joint_accel_rad_s2", "rejected_frames",
+    # safety (issue 8; DESIGN §5)
+    "max_joint_speed_ratio", "max_joint_accel_ratio", "clearance_below_half_dbar_s", "ssm_violation_s",
+    "min_ssm_margin_m", "saturated_ticks", "streamer_clipped_steps",
 )
 
 
 class ReportAccumulator:
-    def __init__(self, dt_s: float):
+    """``max_joint_speed_ratio``: max over joints and ticks of ``|q̇_i| / q̇_max,i`` of the commanded
+    (integrated) state; ``max_joint_accel_ratio`` the same for ``|q̈_i| / q̈_max,i`` (limits: the ones
+    the engine enforces, app.control.limits.JointLimits); ``clearance_below_half_dbar_s``: time with
+    the closest person nearer than ``0.5 d̄_C``; ``ssm_violation_s``: time with the ISO/TS 15066
+    margin ``d - S_p < 0``; ``saturated_ticks``: ticks whose command the output bound cut;
+    ``streamer_clipped_steps``: steps the drive streamer had to cut (filled in by who owns the
+    drives; 0 without)."""
+
+    def __init__(self, dt_s: float, v_max=None, a_max=None):
         self.dt_s = dt_s
+        self._inv_v = None if v_max is None else 1.0 / np.asarray(v_max, float)
+        self._inv_a = None if a_max is None else 1.0 / np.asarray(a_max, float)
         self.reset()
 
     def reset(self):
@@ -36,6 +49,32 @@ class ReportAccumulator:
         self.max_joint_speed = 0.0
         self.max_joint_accel = 0.0
         self.faults = 0
+        self.max_speed_ratio = 0.0
+        self.max_accel_ratio = 0.0
+        self.below_half_dbar_ticks = 0
+        self.ssm_violation_ticks = 0
+        self.min_ssm_margin_m = math.inf
+        self.saturated_ticks = 0
+
+    def add_safety(self, qd_next: np.ndarray, qdd: np.ndarray, d_obs: float, dbar_C_m: float,
+                   ssm_margin_m: float, saturated: bool):
+        """The per-tick safety terms: the commanded state against the limits, clearance, SSM."""
+        if self._inv_v is not None:
+            r = float(np.max(np.abs(qd_next) * self._inv_v))
+            if r > self.max_speed_ratio:
+                self.max_speed_ratio = r
+        if self._inv_a is not None:
+            r = float(np.max(np.abs(qdd) * self._inv_a))
+            if r > self.max_accel_ratio:
+                self.max_accel_ratio = r
+        if d_obs < 0.5 * dbar_C_m:
+            self.below_half_dbar_ticks += 1
+        if ssm_margin_m < 0.0:
+            self.ssm_violation_ticks += 1
+        if ssm_margin_m < self.min_ssm_margin_m:
+            self.min_ssm_margin_m = ssm_margin_m
+        if saturated:
+            self.saturated_ticks += 1
 
     def add(self, region_index: int, summary: tuple, qd: np.ndarray, qdd: np.ndarray, fault: bool = False):
         d_obs, d_self, rn, err = summary
@@ -85,6 +124,13 @@ class ReportAccumulator:
             "max_joint_speed_rad_s": self.max_joint_speed,
             "max_joint_accel_rad_s2": self.max_joint_accel,
             "rejected_frames": int(rejected_frames),
+            "max_joint_speed_ratio": self.max_speed_ratio,
+            "max_joint_accel_ratio": self.max_accel_ratio,
+            "clearance_below_half_dbar_s": self.below_half_dbar_ticks * self.dt_s,
+            "ssm_violation_s": self.ssm_violation_ticks * self.dt_s,
+            "min_ssm_margin_m": fin(self.min_ssm_margin_m),
+            "saturated_ticks": self.saturated_ticks,
+            "streamer_clipped_steps": 0,
             # beyond the contract (extra fields are allowed; the ones above are the contract)
             "min_self_distance_m": fin(self.min_self_distance_m),
             "fault_ticks": self.faults,
