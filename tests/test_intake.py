@@ -396,3 +396,39 @@ def test_high_volume_drops_do_not_hide_the_last_real_error():
     rc.reject("superseded", remember=False, n=40)
     s = rc.snapshot()
     assert s.by_reason == {"body_size": 1, "superseded": 40} and s.last_message == "a 2 mm person"
+
+
+def test_datagrams_the_kernel_dropped_are_counted_too():
+    """A full socket buffer: the kernel drops datagrams the source never sees; on Linux their
+    count is read from /proc/net/udp and counted as 'kernel' rejects."""
+    import os
+
+    if not os.path.exists("/proc/net/udp"):
+        pytest.skip("no /proc/net/udp here")
+    clock, sink, rc = Clock(), Sink(), RejectCounter()
+    src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock, max_datagram_hz=None, max_total_hz=None)
+    try:
+        src._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel's minimum: a few datagrams
+        n = 200
+        _send_all(src.port, [_wire(1.0 + k / 100) for k in range(n)])
+        src.start()
+        assert _until(lambda: src.count_kernel_drops() >= 0 and src.datagrams + src.kernel_drops == n)
+        assert src.kernel_drops > 0 and rc.count("kernel") == src.kernel_drops
+        assert rc.accepted + rc.total + src.intake.pending == n  # every datagram sent accounted for
+    finally:
+        src.stop()
+
+
+def test_datagram_budgets_per_sender_and_in_all():
+    from app.skeleton.sources import _Buckets
+
+    b = _Buckets(100.0, None)
+    # a burst: 34 tokens banked per sender (two of the largest datagrams), then 100/s
+    assert sum(b.take("a", 1, 0.0) for _ in range(50)) == 34
+    assert b.take("a", 1, 0.005) is False and b.take("a", 1, 0.011) is True  # refilled 1 token per 10 ms
+    # another sender has its own bucket; a 64 kB datagram costs 17 tokens
+    assert b.take("b", 17, 0.011) and b.take("b", 17, 0.011) and not b.take("b", 17, 0.011)
+    shared = _Buckets(None, 100.0)  # one bucket for all senders together
+    assert sum(shared.take(("10.0.0.1", p), 1, 0.0) for p in range(50)) == 34
+    assert not shared.take("c", 1, 0.0) and shared.take("c", 1, 0.011)
+    assert _Buckets(None, None).take("x", 10**6, 0.0)

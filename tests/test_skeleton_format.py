@@ -383,3 +383,4 @@ def test_body_size_is_a_reason_and_judged_from_tracked_long_bones_only():
         j[:3] = [v / 1000.0 for v in j[:3]]  # metres in a frame declared mm
     err = _reject(d, "body_size", "bodies[0]", "0.5-2.5 m", "'mm'")
     assert err.field == "bodies[0]"
+    assert parse_frame(d, check_size=False).units == "mm"  # e.g. replaying an old recording

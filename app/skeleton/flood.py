@@ -170,13 +170,16 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
         "send_errors": send_errors,
         "received": received,
         "lost_in_kernel": sent - send_errors - received,  # socket buffer overflow: never reached the source
+        "kernel_drops_counted": src.kernel_drops,  # ... of which counted (read from /proc/net/udp)
         "delivered": counting.frames,
         "delivered_hz": round(counting.frames / max(send_s, 1e-9), 1),
         "accepted": accepted,
         "dropped": dropped,
         "dropped_by_reason": by_reason,
         "pending": src.intake.pending,
-        "unaccounted": received - accepted - dropped - src.intake.pending,  # 0 by design (if nothing else counts into rejects)
+        # 0 by design (if nothing else counts into rejects): every datagram sent is accepted, dropped by
+        # reason (kernel drops included), or still waiting in a slot
+        "unaccounted": sent - send_errors - accepted - dropped - src.intake.pending,
         "receiver_cpu_s": None if cpu0 is None or cpu1 is None else round(cpu1 - cpu0, 3),
         "receiver_cpu_ratio": None if cpu0 is None or cpu1 is None else round((cpu1 - cpu0) / wall, 3),
         "max_rate_hz": src.intake.max_rate_hz,

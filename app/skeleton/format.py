@@ -103,6 +103,7 @@ DROP_REASONS = (
     "rate",  # the sender exceeded its datagram budget (dropped before decoding)
     "not_allowed",  # the sender is not in the source's allow-list
     "senders",  # too many distinct senders at once (the source's bounded table is full)
+    "kernel",  # dropped by the kernel before the source read it: the socket's receive buffer was full
 )
 
 assert tuple(JOINT_COUNTS) == SENSORS, "joints.SENSOR_MAPS and frame.SENSORS disagree"
@@ -267,11 +268,13 @@ def _check_top(obj: dict) -> tuple[float, str, str]:
     return t, obj["sensor"], obj["units"]
 
 
-def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> SkeletonFrame:
+def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES, *, check_size: bool = True) -> SkeletonFrame:
     """Validate one ``skel/1`` frame (raw bytes, a str, or an already-decoded dict) and return
     it as a :class:`SkeletonFrame` (joint arrays read-only, in the frame's own units and
     frame). Raises :class:`FrameError` on anything outside the contract (including an
-    implausible body size, see the module docstring)."""
+    implausible body size, see the module docstring; ``check_size=False`` skips that one check,
+    for frames that were already accepted once -- e.g. a recording's, which may hold simulated
+    people with an arbitrary ``noise_m`` that were never checked)."""
     obj = data if isinstance(data, dict) else _decode(data, max_bytes)
     t, sensor, units = _check_top(obj)
     count = JOINT_COUNTS[sensor]
@@ -296,7 +299,7 @@ def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES) -> S
             raise FrameError("duplicate_body", f"{where}.id {bid} appears twice in this frame (ids must be unique)", f"{where}.id")
         seen.add(bid)
         xyz, state = _parse_joints(b["joints"], count, limit, where)
-        height = body_height_m(xyz, state, sensor, units)
+        height = body_height_m(xyz, state, sensor, units) if check_size else None
         if height is not None and not MIN_BODY_HEIGHT_M <= height <= MAX_BODY_HEIGHT_M:
             hint = " (metres sent as units 'mm'?)" if height < MIN_BODY_HEIGHT_M and units == "mm" else ""
             raise FrameError(

@@ -34,7 +34,8 @@ is logged and counted in the source's ``sink_errors``, and the loop goes on.
 Bounded intake (the network sources, :class:`UdpSource` and :class:`OscSource`): a sender can
 flood the port, but the sink never sees more than ``max_rate_hz`` frames per second per
 *stream* (a stream = one sender address and sensor for UDP; one sensor and body set for OSC),
-and every datagram that is not delivered is counted in the reject counter by reason:
+and every datagram that is not delivered is counted in the reject counter by reason (on Linux even those
+the kernel dropped because the socket's buffer was full: ``kernel``, read from /proc/net/udp):
 
 1. the receiving thread drains the socket in non-blocking batches (``recvfrom_into``; Python
    has no ``recvmmsg``) and does the cheap checks first: the sender allow-list
@@ -54,7 +55,7 @@ and every datagram that is not delivered is counted in the reject counter by rea
    thread wakes up for it). A first frame after a quiet spell is delivered at once, so a
    30 Hz Kinect sees no added latency with the default 120 Hz.
 
-So per datagram: ``datagrams == accepted + rejects.total + pending`` (``pending``: frames in
+So per datagram: ``datagrams + kernel_drops == accepted + rejects.total + pending`` (``pending``: frames in
 slots). At most :data:`MAX_STREAMS` streams are held (a new one beyond that, while all are
 busy, is dropped as ``senders``). :class:`FileSource` and :class:`ApiSource` check the ``t``
 order too (per sensor) but are not rate limited (a file replays at its own pace; the API has
@@ -95,16 +96,19 @@ OSC_STATES = {"Tracked": TRACKED, "Inferred": INFERRED, "NotTracked": NOT_TRACKE
 SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT[?allow=IP,...]", "osc:HOST:PORT[?allow=IP,...]", "sim:NAME")
 
 DEFAULT_MAX_RATE_HZ = 120.0  # frames per second per stream handed to the sink (Kinect: 30)
-DEFAULT_UDP_DATAGRAM_HZ = 1000.0  # skel/1 datagrams per second per sender before decoding
-DEFAULT_UDP_TOTAL_HZ = 4000.0  # ... and for all senders together (bounds the decoding CPU: ~20 % of a core)
+DEFAULT_UDP_DATAGRAM_HZ = 300.0  # skel/1 datagrams per second per sender before decoding (10x a Kinect)
+DEFAULT_UDP_TOTAL_HZ = 1200.0  # ... and for all senders together (bounds the decoding CPU: ~6 % of a core)
 DEFAULT_OSC_DATAGRAM_HZ = 20000.0  # OSC: one message per joint, 6 bodies x 27 x 30 Hz ~ 4900/s
 DEFAULT_OSC_TOTAL_HZ = 40000.0
 FORGET_AFTER_S = 1.0  # a stream silent this long is forgotten (its t order starts again)
 MAX_STREAMS = 64  # streams (sender+sensor) held at once
 MAX_SENDERS = 1024  # token buckets held at once (beyond: one shared bucket)
 DRAIN_BATCH = 256  # datagrams read per batch before the slots are delivered
-BUCKET_BURST_S = 0.05  # a sender may burst this many seconds' worth of its datagram budget
+BUCKET_BURST_S = 0.05  # a sender may burst this many seconds' worth of its datagram budget ...
 COST_BYTES = 4096  # a datagram costs 1 + len // COST_BYTES tokens (decoding is ~linear in size)
+BUCKET_MIN_BURST = 2 * (1 + 65536 // COST_BYTES)  # ... and at least two of the largest datagrams
+UDP_RCVBUF_BYTES = 1 << 20  # socket receive buffer asked for (the kernel caps it at net.core.rmem_max)
+KERNEL_DROPS_EVERY_S = 0.5  # how often the kernel's drop count of the socket is read (Linux)
 
 
 # ------------------------------------------------------------------------------ shared
@@ -274,7 +278,7 @@ class _Buckets:
         self.rate_hz = _check_rate("max_datagram_hz", rate_hz)
         self.total_hz = _check_rate("max_total_hz", total_hz)
         self._b: dict = {}
-        self._all = [max(4.0, (self.total_hz or 0.0) * BUCKET_BURST_S), -math.inf]
+        self._all = [_burst(self.total_hz or 0.0), -math.inf]
 
     def take(self, sender, cost: float, now: float) -> bool:
         if self.rate_hz and not self._take_sender(sender, cost, now):
@@ -285,7 +289,7 @@ class _Buckets:
 
     @staticmethod
     def _take(b: list, rate: float, cost: float, now: float) -> bool:
-        burst = max(4.0, rate * BUCKET_BURST_S)
+        burst = _burst(rate)
         tokens = min(burst, b[0] + max(0.0, now - b[1]) * rate)
         b[1] = now
         if tokens < cost:
@@ -304,11 +308,15 @@ class _Buckets:
                     sender = "*"  # a shared bucket for everyone beyond the table
             b = self._b.get(sender)
             if b is None:
-                b = self._b[sender] = [max(4.0, self.rate_hz * BUCKET_BURST_S), now]
+                b = self._b[sender] = [_burst(self.rate_hz), now]
         return self._take(b, self.rate_hz, cost, now)
 
     def describe(self) -> str:
         return f"{self.rate_hz or 'unlimited'} per sender, {self.total_hz or 'unlimited'} in all"
+
+
+def _burst(rate_hz: float) -> float:
+    return max(float(BUCKET_MIN_BURST), rate_hz * BUCKET_BURST_S)
 
 
 def _check_rate(name: str, v) -> float | None:
@@ -380,6 +388,34 @@ def _bind_udp(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _socket_inode(sock: socket.socket) -> int | None:
+    import os
+
+    try:
+        return os.fstat(sock.fileno()).st_ino
+    except OSError:
+        return None
+
+
+def _kernel_drops(inode: int | None) -> int | None:
+    """Datagrams the kernel dropped for the socket with this inode (its receive buffer was
+    full): the ``drops`` column of /proc/net/udp[6]. None where that is not available."""
+    if inode is None:
+        return None
+    key = str(inode)
+    for path in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(path, "rb") as f:
+                next(f, None)
+                for line in f:
+                    parts = line.split()
+                    if len(parts) > 12 and parts[9].decode() == key:
+                        return int(parts[12])
+        except (OSError, ValueError):
+            return None
+    return None
+
+
 def _check_port(port) -> int:
     if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise ParamError("port", f"must be an integer in [0, 65535] (0: any free port), got {port!r}")
@@ -417,7 +453,15 @@ class UdpSource(_Delivering):
         self._buckets = _Buckets(max_datagram_hz, max_total_hz)
         self._sock = _bind_udp(host, _check_port(port))
         self._sock.setblocking(False)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        except OSError:
+            pass
         self.port = self._sock.getsockname()[1]
+        self._inode = _socket_inode(self._sock)
+        self._kernel_drops0 = _kernel_drops(self._inode)
+        self.kernel_drops = 0  # counted as "kernel" rejects when read (Linux; every KERNEL_DROPS_EVERY_S)
+        self._drops_lock = threading.Lock()
         self.datagrams = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -443,7 +487,7 @@ class UdpSource(_Delivering):
         return self._thread is not None and self._thread.is_alive()
 
     def stats(self) -> dict:
-        return {**super().stats(), "datagrams": self.datagrams, "allow": None if self.allow is None else repr(self.allow),
+        return {**super().stats(), "datagrams": self.datagrams, "kernel_drops": self.kernel_drops, "allow": None if self.allow is None else repr(self.allow),
                 "intake": self.intake.stats()}
 
     def _run(self) -> None:
@@ -454,8 +498,12 @@ class UdpSource(_Delivering):
             sel.register(self._sock, selectors.EVENT_READ)
         except (OSError, ValueError):
             return
+        next_drops_s = time.monotonic() + KERNEL_DROPS_EVERY_S
         try:
             while not self._stop.is_set():
+                if self._kernel_drops0 is not None and time.monotonic() >= next_drops_s:
+                    next_drops_s = time.monotonic() + KERNEL_DROPS_EVERY_S
+                    self.count_kernel_drops()
                 timeout = self._poll_s
                 due = self.intake.next_due()
                 if due is not None:
@@ -475,6 +523,24 @@ class UdpSource(_Delivering):
                     self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
         finally:
             sel.close()
+            self.count_kernel_drops()
+
+    def count_kernel_drops(self) -> int:
+        """Read the kernel's drop count of the socket (datagrams that never reached us because
+        the receive buffer was full) and count the new ones as ``kernel`` rejects."""
+        if self._kernel_drops0 is None:
+            return 0
+        with self._drops_lock:
+            total = _kernel_drops(self._inode)
+            if total is None:
+                return 0
+            new = total - self._kernel_drops0 - self.kernel_drops
+            if new > 0:
+                self.kernel_drops += new
+        if new > 0:
+            self.rejects.reject("kernel", f"the kernel dropped {new} datagrams (the receive buffer of UDP port "
+                                          f"{self.port} was full)", n=new, remember=False)
+        return max(new, 0)
 
     def _drain(self, buf, view) -> None:
         """Read up to DRAIN_BATCH waiting datagrams (non-blocking) and offer each to the intake;
