@@ -22,8 +22,8 @@ def v0s(emu, joint, since):
 
 
 def no_motion_or_enable_after(emu, joint, t):
-    """After the stop began nothing may move or power the axis again."""
-    late = [e for e in emu.entries(joint, since=t) if e.cmd in ("LA", "LR", "M", "EN")]
+    """After the stop's V0 (the first V0 after ``t``) nothing may move or power the axis again."""
+    late = [e for e in emu.entries(joint, since=v0s(emu, joint, t)[0].t) if e.cmd in ("LA", "LR", "M", "EN")]
     assert not late, f"{joint} got {[e.text for e in late]} after the stop"
 
 
@@ -54,7 +54,11 @@ def test_a_silent_drive_never_delays_the_other_axes_v0(rig, silent):
     assert not any(emu.entries(j, "DI", since=t0) for j in THREE)  # ... and nothing was disabled yet
     last_v0 = max(v0s(emu, j, t0)[0].t for j in THREE)
     assert not [e for j in THREE for e in emu.entries(j, since=t0) if e.cmd in ("GN", "DI") and e.t < last_v0]  # V0 first
-    clock.set_rate(200.0)  # let the streamer's clock run: the silent drive is given up, then DI after rest
+    # the drive recovers (its V0 answer is lost for good); the streamer's clock runs again and jumps
+    # past the 10 s: the V0 confirmation is given up, the others come to rest, then DI everywhere
+    emu.drive(silent).mute_from, emu.drive(silent).mute = None, False
+    clock.set_rate(1.0)
+    clock.advance(10.5)
     st = stopped(s, "disarm", timeout=10.0)
     rep = st["last_stop"]["stop_report"]
     assert rep[silent]["V0"].startswith("not confirmed"), rep
@@ -63,6 +67,7 @@ def test_a_silent_drive_never_delays_the_other_axes_v0(rig, silent):
         no_motion_or_enable_after(emu, j, t0)
         if j != silent:
             assert rep[j] == {"V0": "ok", "rest": True, "DI": "ok"}, rep
+    assert rep[silent]["rest"].startswith("unknown") and rep[silent]["DI"] == "ok"  # DI after the whole stopping time
     no_rearm(emu, s, "wrist_pitch")
 
 
@@ -137,8 +142,9 @@ def test_clipped_steps_count_only_real_cuts(rig, late_ms, clipped):
     (each robot_state() here is ``late_ms`` of engine time); round-off is not a cut. A stream
     more than four periods late has to cut, and counts it."""
     v = 2.0
+    # (engine time runs late_ms / 5 times faster than the drives here: no following-error trip)
     emu, eng, s = rig(fn=lambda t: np.array([0, 0, 0, min(0.8, v * max(0.0, t - 0.05)), 0, 0]), max_speed_rad_s=v,
-                      step_ms=late_ms)
+                      step_ms=late_ms, max_following_error_rad=2.0)
     s.arm()
     assert wait_for(lambda: abs(s.status()["joints"][1]["commanded_rad"] - 0.8) < 1e-9, 5.0), s.status()["last_stop"]
     st = s.status()

@@ -6,8 +6,8 @@ One ``[[drive]]`` table per joint, an optional ``[stream]`` table for the stream
     period_ms = 5.0               # command period (the paper: 5 ms, 200 Hz)
     answer_mode = 2               # 2: every LA/M confirmed "OK"; 1: silent LA + one M per line
     readback_hz = 25.0            # measured-position read-back per drive (round robin per port)
-    answer_timeout_ms = 50.0      # a drive that does not answer within this trips the stop
-    loop_watchdog_ms = 50.0       # control loop tick not advancing for longer: stop
+    answer_timeout_ms = 15.0      # a drive that does not answer within this trips the stop
+    loop_watchdog_ms = 20.0       # control loop tick not advancing for longer: stop
     stale_grace_s = 0.5           # skeleton stale (engine braking) for longer: stop
     max_line_utilisation = 0.8    # share of the period the RS-232 traffic may take
     xonxoff = true                # manual: XON/XOFF for rapid command sequences
@@ -84,8 +84,10 @@ class StreamConfig:
     period_s: float = 0.005
     answer_mode: int = 2
     readback_hz: float = 25.0
-    answer_timeout_s: float = 0.05
-    loop_watchdog_s: float = 0.05
+    # 15 ms: a one-drive 115200-baud exchange is 2.7 ms on the wire (docs/drives.md, "Stopping");
+    # with the drive's processing, a 1 ms USB latency timer each way and scheduling it stays < 7 ms
+    answer_timeout_s: float = 0.015
+    loop_watchdog_s: float = 0.020  # 20 ticks of the 1 kHz loop; + one period stays inside the 40 ms stop budget
     stale_grace_s: float = 0.5
     max_line_utilisation: float = 0.8
     xonxoff: bool = True
@@ -184,6 +186,30 @@ class DrivesConfig:
         for d in self.drives:
             out.setdefault(d.port, []).append(d)
         return out
+
+    def joint_limits(self, missing: str = "robot"):
+        """Per-joint limits ``(q_min_rad, q_max_rad, v_max_rad_s, a_max_rad_s2)``, four float
+        arrays in robot joint order (``joints.names``, RobotModel.joint_names). A joint with a
+        drive has the drive's ``min_rad``, ``max_rad``, ``max_speed_rad_s`` and the smaller of
+        ``max_accel_rad_s2`` / ``max_decel_rad_s2``; a joint without one has the robot's value
+        (``missing="robot"``) or NaN (``missing="nan"``). The drive's limits lie inside the
+        robot's position limits (checked on load) but may be looser in speed or acceleration, so
+        an engine takes the tighter of both: ``np.minimum(robot_v, v)`` (``np.fmin`` with NaN)."""
+        import numpy as np
+
+        if missing not in ("robot", "nan"):
+            raise ValueError(f"missing must be 'robot' or 'nan', got {missing!r}")
+        j = self.joints or JointLimits.ntu_arm()
+        n = len(j.names)
+        if missing == "robot":
+            out = [np.array(x, dtype=float) for x in (j.q_min_rad, j.q_max_rad, j.v_max_rad_s, j.a_max_rad_s2)]
+        else:
+            out = [np.full(n, np.nan) for _ in range(4)]
+        for d in self.drives:
+            i = d.joint_index
+            out[0][i], out[1][i], out[2][i] = d.min_rad, d.max_rad, d.max_speed_rad_s
+            out[3][i] = min(d.max_accel_rad_s2, d.max_decel_rad_s2)
+        return tuple(out)
 
     def by_joint(self, joint: str) -> DriveConfig:
         for d in self.drives:

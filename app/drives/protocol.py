@@ -25,6 +25,7 @@ ENCRES per motor revolution), speeds in motor rpm, accelerations in 1/s^2, curre
 
 from __future__ import annotations
 
+import os
 import re
 import select
 import threading
@@ -161,9 +162,10 @@ class McdcLine:
     _lines: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
     _lines_lock = threading.Lock()
 
-    def __init__(self, port, name: str | None = None):
+    def __init__(self, port, name: str | None = None, clock=time.monotonic):
         self.port = port
         self.name = name or str(getattr(port, "port", None) or getattr(port, "name", None) or "serial")
+        self.clock = clock  # answer deadlines are on this clock (injectable: tests hold or advance it)
         self.lock = threading.RLock()
         self._buf = bytearray()
         try:
@@ -210,6 +212,38 @@ class McdcLine:
             raise DriveTimeout(f"{self.name}: only {n} of {len(data)} bytes of {what!r} written", command=what, port=self.name)
         self.tx_bytes += len(data)
 
+    def write_nowait(self, data: bytes, what: str) -> int:
+        """Write without waiting: returns how many bytes the port took now (fewer than
+        ``len(data)`` only when its output buffer is full, e.g. XOFF held). The stop writes V0 to
+        every port this way, so that no port can delay another."""
+        if self._fd is None:
+            self.write(data, what)
+            return len(data)
+        try:
+            n = os.write(self._fd, data)  # pyserial opens the port O_NONBLOCK
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            raise PortLost(f"{self.name}: port failed writing {what!r}: {exc}", command=what, port=self.name) from exc
+        self.tx_bytes += n
+        return n
+
+    def fileno(self) -> int | None:
+        return self._fd
+
+    def poll_lines(self) -> list[str]:
+        """Complete non-empty lines received so far, without waiting (a partial line stays
+        buffered; noise is dropped and counted)."""
+        while self._read_available(0.0):
+            pass
+        out = []
+        line = self._pop_line()
+        while line is not None:
+            if line:
+                out.append(line)
+            line = self._pop_line()
+        return out
+
     def _read_available(self, wait_s: float) -> bool:
         """Move what the port has into the buffer, waiting up to ``wait_s`` for the first byte."""
         port = self.port
@@ -248,18 +282,18 @@ class McdcLine:
         raw = bytes(self._buf[:i])
         del self._buf[: i + 1]
         clean = bytes(b for b in raw if 0x20 <= b <= 0x7E)
-        self.noise_bytes += sum(1 for b in raw if not (0x20 <= b <= 0x7E) and b != 0x0D)
+        self.noise_bytes += sum(1 for b in raw if not (0x20 <= b <= 0x7E) and b not in (0x0D, XON, XOFF))
         return clean.decode("ascii").strip()
 
     def read_line(self, deadline: float, what: str) -> str:
-        """The next non-empty, non-noise line before ``deadline`` (time.monotonic)."""
+        """The next non-empty, non-noise line before ``deadline`` (on :attr:`clock`)."""
         while True:
             line = self._pop_line()
             while line is not None:
                 if line:
                     return line
                 line = self._pop_line()
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self.clock()
             if remaining <= 0 and self._read_available(0.0):
                 continue  # it had arrived while this thread was not running: not a timeout
             if remaining <= 0:
@@ -267,7 +301,8 @@ class McdcLine:
                 tail = f" (partial {partial!r})" if partial else ""
                 raise DriveTimeout(f"{self.name}: no answer to {what!r} within the timeout{tail}",
                                    command=what, answer=partial or None, port=self.name)
-            self._read_available(remaining)
+            # another clock than the real one (tests) may be held or run fast: look at it often
+            self._read_available(remaining if self.clock is time.monotonic else min(remaining, 0.002))
 
     def drain(self) -> list[str]:
         """Everything received but not asked for (non-blocking): complete lines are returned,
@@ -302,7 +337,7 @@ class McdcLine:
             if first is not None:
                 first._check_stray(stray, texts[0])
             self.write(b"".join(t.encode("ascii") + b"\r" for t in texts), " ".join(texts))
-            deadline = time.monotonic() + timeout_s
+            deadline = self.clock() + timeout_s
             silent = [t for t, p in zip(texts, pendings) if p is None or p.kind == "none"]
             if silent:
                 self.last_unconfirmed = silent[-1]
@@ -446,7 +481,7 @@ class McdcDrive:
             self.line.write(text.encode("ascii") + b"\r", text)
             if kind == "none":
                 self.line.last_unconfirmed = text
-        return Pending(text, kind, time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s))
+        return Pending(text, kind, self.line.clock() + (self.timeout_s if timeout_s is None else timeout_s))
 
     def finish(self, pending: Pending) -> str:
         """The answer to ``pending`` ('' when the answer mode sends none); raises the matching
@@ -511,7 +546,7 @@ class McdcDrive:
             self.line.drain()
             self.line.write(f"{answ}\r{query}\r".encode("ascii"), f"{answ} {query}")
             self.answer_mode = mode
-            pending = Pending(query, "value", time.monotonic() + self.timeout_s)
+            pending = Pending(query, "value", self.line.clock() + self.timeout_s)
             seen_ok = False
             while True:
                 line = self.finish(Pending(query, "raw", pending.deadline))

@@ -40,6 +40,7 @@ recorded with its cause and time; nothing re-arms by itself.
 from __future__ import annotations
 
 import atexit
+import select
 import threading
 import time
 import weakref
@@ -51,13 +52,16 @@ import numpy as np
 
 from app.drives.bandwidth import check_bandwidth
 from app.drives.config import DriveConfig, DrivesConfig
-from app.drives.protocol import (AnswerMode, DriveError, DriveTimeout, McdcDrive, McdcLine, OperationStatus, PortLost,
-                                 open_port)
+from app.drives.protocol import (ASYNC_ANSWERS, OK, AnswerMode, DriveError, DriveTimeout, McdcDrive, McdcLine,
+                                 OperationStatus, PortLost, format_command, open_port)
 from app.errors import ParamError, RiskspaceError
 
 OST_EVERY = 10  # every tenth read-back of a drive is its status register
 ARM_TIMEOUT_S = 0.2  # answers during arming (settings, EEPROM reads) may be slower than streaming ones
-STOP_TIMEOUT_S = 0.05
+STOP_TIMEOUT_S = 0.05  # confirmations of the stop's V0 / DI (they delay nothing: every port already has its V0)
+CLIP_TOL_RAD = 1e-9  # a step or position cut by less is round-off, not a clip
+MAX_STEP_PERIODS = 4  # a step may cover the engine's motion of at most this many periods (a late stream)
+SENT_UNCONFIRMED = "sent (answer mode 1: not confirmed)"
 
 
 class DriveArmError(RiskspaceError):
@@ -73,7 +77,7 @@ class StopCause:
     port: str | None = None
 
 
-@dataclass
+@dataclass(eq=False)
 class _Axis:
     cfg: DriveConfig
     drive: McdcDrive
@@ -86,12 +90,14 @@ class _Axis:
     status: OperationStatus | None = None
     reads: int = 0
     sent: dict | None = None
+    clipped: int = 0  # cycles whose step was cut to the speed limit
+    pos_clipped: int = 0  # cycles whose command was cut to [min_rad, max_rad]
 
     def __post_init__(self):
         self.sent = {"LA": 0, "M": 0, "POS": 0, "OST": 0}
 
 
-@dataclass
+@dataclass(eq=False)
 class _Line:
     port: str
     serial: object
@@ -99,6 +105,8 @@ class _Line:
     axes: list
     read_acc: float = 0.0
     read_next: int = 0
+    outstanding: int = 0  # answers due from the last cycle and not read (a cycle cut short by a fault)
+    noise_seen: int = 0  # line.noise_bytes when last checked
 
     @property
     def shared(self) -> bool:
@@ -154,6 +162,8 @@ class DriveStreamer:
         self._late = deque(maxlen=2000)
         self._cycles = 0
         self._overruns = 0
+        self._clipped_steps = 0
+        self._pos_clipped_steps = 0
         self._armed_since: str | None = None
         self._last_stop: dict | None = None
         self._stops: deque = deque(maxlen=20)
@@ -234,7 +244,7 @@ class DriveStreamer:
                 ser = self._open(port, drives[0].baud)
             except Exception as exc:  # noqa: BLE001
                 raise DriveArmError(f"cannot open {port} for {', '.join(d.joint for d in drives)}: {exc}") from exc
-            line = McdcLine(ser, name=port)
+            line = McdcLine(ser, name=port, clock=self._clock)
             axes = [_Axis(d, McdcDrive(line, d.node, max(ARM_TIMEOUT_S, s.answer_timeout_s), s.answer_mode, name=d.joint))
                     for d in drives]
             self._lines.append(_Line(port, ser, line, axes))
@@ -313,15 +323,20 @@ class DriveStreamer:
             ax.drive.enable()
         for ax in self._axes:
             ax.drive.timeout_s = s.answer_timeout_s
+            ax.clipped = ax.pos_clipped = 0
+        for ln in self._lines:
+            ln.line.drain()
+            ln.outstanding, ln.noise_seen = 0, ln.line.noise_bytes
         with self._pub:
             self._periods.clear()
             self._late.clear()
             self._cycles = self._overruns = 0
+            self._clipped_steps = self._pos_clipped_steps = 0
             self._last_cycle_t = None
 
     def _abort_arm(self, exc: BaseException):
         self._last_error = {"kind": "arm_refused", "message": str(exc), "time": _now_iso(), "t": self._clock()}
-        report = self._safe_stop(StopCause("arm_refused", str(exc)))
+        report = self._safe_stop(StopCause("arm_refused", str(exc)), [])
         self._last_error["stop_report"] = report
         self._close_ports()
         self._state = "disarmed"
@@ -349,8 +364,9 @@ class DriveStreamer:
         prev_start = None
         lo = np.array([a.cfg.min_rad for a in self._axes])
         hi = np.array([a.cfg.max_rad for a in self._axes])
-        step_max = np.array([a.cfg.max_speed_rad_s * period for a in self._axes])
+        v_max = np.array([a.cfg.max_speed_rad_s for a in self._axes])
         idx = np.array([a.cfg.joint_index for a in self._axes])
+        t_engine_prev = None
         while True:
             req = self._stop_request
             if req is not None:
@@ -376,11 +392,29 @@ class DriveStreamer:
             q = np.asarray(st["q"], dtype=float)[idx]
             if not np.all(np.isfinite(q)):
                 return StopCause("engine_error", f"non-finite joint command {q.tolist()}")
+            # the step may cover what the engine can move in the engine time since the last sample
+            # (at least one period, at most MAX_STEP_PERIODS): an engine inside its speed limit is
+            # never cut, however late this thread samples it
+            t_engine = st.get("t_s")
+            dt = period
+            if t_engine is not None and t_engine_prev is not None and t_engine > t_engine_prev:
+                dt = min(max(t_engine - t_engine_prev, period), MAX_STEP_PERIODS * period)
+            t_engine_prev = t_engine
+            step_max = v_max * dt
             q_prev = np.array([a.q_cmd for a in self._axes])
-            q_new = q_prev + np.clip(np.clip(q, lo, hi) - q_prev, -step_max, step_max)
-            for a, qn in zip(self._axes, q_new):
-                a.q_cmd = float(qn)
-                a.counts_cmd = a.cfg.counts(a.q_cmd)
+            q_lim = np.clip(q, lo, hi)
+            want = q_lim - q_prev
+            cut = np.abs(want) > step_max + CLIP_TOL_RAD
+            pos_cut = np.abs(q_lim - q) > CLIP_TOL_RAD
+            q_new = q_prev + np.clip(want, -step_max, step_max)
+            with self._pub:
+                for a, qn, c, pc in zip(self._axes, q_new, cut, pos_cut):
+                    a.q_cmd = float(qn)
+                    a.counts_cmd = a.cfg.counts(a.q_cmd)
+                    a.clipped += int(c)
+                    a.pos_clipped += int(pc)
+                self._clipped_steps += int(cut.any())
+                self._pos_clipped_steps += int(pos_cut.any())
             start = clock()
             cause = self._exchange()
             with self._pub:
@@ -400,7 +434,7 @@ class DriveStreamer:
                 t_next = now
             wait = t_next - clock()
             if wait > 0:
-                time.sleep(wait)
+                time.sleep(min(wait, period))
 
     def _reads_due(self, ln: _Line) -> list:
         s = self.config.stream
@@ -441,6 +475,8 @@ class DriveStreamer:
                     pendings = ln.line.start_batch([(None if a is None else a.drive, cmd, arg) for a, cmd, arg in items], timeout)
                 except DriveError as exc:
                     return self._cause_of(exc, ln, items[0][0])
+                # answers due, until read: a stop cutting this cycle short skips the unread ones
+                ln.outstanding = sum(1 for p in pendings if p is not None and p.kind != "none")
                 for a, cmd, _ in items:
                     for x in (ln.axes if a is None else (a,)):
                         x.sent[cmd] += 1
@@ -451,8 +487,12 @@ class DriveStreamer:
                         continue
                     try:
                         ans = a.drive.finish(pending)
-                    except DriveError as exc:
+                    except (DriveTimeout, PortLost) as exc:  # not read: still due
                         return self._cause_of(exc, ln, a)
+                    except DriveError as exc:  # an answer was read (an error string, a garbled line)
+                        ln.outstanding -= pending.kind != "none"
+                        return self._cause_of(exc, ln, a)
+                    ln.outstanding -= pending.kind != "none"
                     if cmd == "POS":
                         cause = self._measured(a, ans)
                         if cause is not None:
@@ -465,6 +505,13 @@ class DriveStreamer:
                         if a.status.faults:
                             return StopCause("drive_fault", f"{a.cfg.label} reports {', '.join(a.status.faults)} (OST {a.status.raw})",
                                              a.cfg.joint, ln.port)
+                noise = ln.line.noise_bytes - ln.noise_seen
+                if noise:
+                    ln.noise_seen = ln.line.noise_bytes
+                    who = ", ".join(x.cfg.joint for x in ln.axes)
+                    return StopCause("line_noise", f"{ln.port}: {noise} byte(s) of line noise around the answers of {who} "
+                                                   "(wrong baud, cable or interference): the line cannot be trusted",
+                                     ln.axes[0].cfg.joint if not ln.shared else None, ln.port)
         return None
 
     def _measured(self, a: _Axis, ans: str) -> StopCause | None:
@@ -511,9 +558,10 @@ class DriveStreamer:
             with self._lock:
                 if self._state not in ("stopping", "arming"):
                     self._open_for_stop()
-                    report = self._safe_stop(StopCause(cause.kind, cause.message + " (not armed)"))
+                    t_decided, timeline = self._clock(), []
+                    report = self._safe_stop(StopCause(cause.kind, cause.message + " (not armed)"), timeline)
                     self._close_ports()
-                    self._record_stop(StopCause(cause.kind, cause.message + " (not armed)"), report)
+                    self._record_stop(StopCause(cause.kind, cause.message + " (not armed)"), report, t_decided, timeline)
         return self.status()
 
     def _open_for_stop(self):
@@ -523,7 +571,7 @@ class DriveStreamer:
                 ser = self._open(port, drives[0].baud)
             except Exception:  # noqa: BLE001 - unreachable: nothing to stop there
                 continue
-            line = McdcLine(ser, name=port)
+            line = McdcLine(ser, name=port, clock=self._clock)
             axes = [_Axis(d, McdcDrive(line, d.node, max(STOP_TIMEOUT_S, self.config.stream.answer_timeout_s),
                                        self.config.stream.answer_mode, name=d.joint)) for d in drives]
             self._lines.append(_Line(port, ser, line, axes))
@@ -535,95 +583,81 @@ class DriveStreamer:
         return max(d.max_speed_rad_s / d.max_decel_rad_s2 for d in self.config.drives) * 1.5 + 0.25
 
     def _finish(self, cause: StopCause):
+        t_decided = self._clock()
         self._state = "stopping"
-        report = self._safe_stop(cause)
+        timeline: list = []
+        report = self._safe_stop(cause, timeline)
         self._close_ports()
-        self._record_stop(cause, report)
+        self._record_stop(cause, report, t_decided, timeline)
         with self._lock:
             if self._state == "stopping":
                 self._state = "disarmed"
             self._thread = None if self._thread is threading.current_thread() else self._thread
 
-    def _record_stop(self, cause: StopCause, report: dict):
-        entry = {**asdict(cause), "time": _now_iso(), "t": self._clock(), "stop_report": report}
+    def _record_stop(self, cause: StopCause, report: dict, t_decided: float | None = None, timeline: list | None = None):
+        entry = {**asdict(cause), "time": _now_iso(), "t": self._clock(), "t_decided": t_decided, "stop_report": report,
+                 "timeline": timeline or []}
         with self._pub:
             self._last_stop = entry
             self._stops.append(entry)
             self._armed_since = None
 
-    def _safe_stop(self, cause: StopCause) -> dict:
-        """V0 to every drive, wait for rest (GN ~ 0) or the stopping time, then DI where
-        configured. Best effort: every failure is reported per joint, none raises."""
+    def _wait_until(self, t: float):
+        """Sleep until ``t`` on the streamer's clock (in short steps: the clock is injectable)."""
+        while True:
+            left = t - self._clock()
+            if left <= 0:
+                return
+            time.sleep(min(left, 0.005))
+
+    def _safe_stop(self, cause: StopCause, timeline: list) -> dict:
+        """Every axis at once: ``V0`` to every drive of every port, one non-blocking write per port
+        and all ports written before any answer is read, so a silent drive or a stuck port delays
+        no other axis. Then the confirmations of all ports together, the rest (``GN`` ~ 0, one
+        query per port and round, all ports in parallel; an axis whose ``V0`` was not confirmed
+        gets the whole stopping time), then ``DI`` where configured, again on all ports at once.
+        Best effort: every failure is reported per joint, none raises. ``timeline`` gets
+        ``{"t", "event", "joint"}`` entries (streamer clock)."""
+        clock = self._clock
+        confirm_s = max(STOP_TIMEOUT_S, self.config.stream.answer_timeout_s)
         report = {a.cfg.joint: {"V0": None, "rest": None, "DI": None} for a in self._axes}
         dead = {cause.port} if cause.kind == "port_lost" and cause.port else set()
         for a in self._axes:
-            a.drive.timeout_s = max(STOP_TIMEOUT_S, self.config.stream.answer_timeout_s)
-        v0_ok, v0_unconfirmed = [], []
-        for ln in self._lines:
-            for a in ln.axes:
-                r = report[a.cfg.joint]
-                if ln.port in dead:
-                    r["V0"] = "port lost"
-                    continue
-                try:
-                    a.drive.velocity(0)
-                    r["V0"] = "ok"
-                    v0_ok.append((ln, a))
-                except PortLost as exc:
-                    dead.add(ln.port)
-                    r["V0"] = f"port lost: {exc}"
-                except DriveTimeout as exc:
-                    r["V0"] = f"not confirmed: {exc}"
-                    v0_unconfirmed.append((ln, a))
-                except DriveError as exc:
-                    r["V0"] = f"error: {exc}"
-                    v0_unconfirmed.append((ln, a))
-        deadline = self._clock() + self._stop_time()
-        pending = list(v0_ok)
-        while pending and self._clock() < deadline:
-            for ln, a in list(pending):
-                if ln.port in dead:
-                    pending.remove((ln, a))
-                    continue
-                try:
-                    rpm = a.drive.velocity_actual()
-                except PortLost:
-                    dead.add(ln.port)
-                    continue
-                except DriveError:
-                    continue
-                if abs(rpm) <= max(2.0, 0.01 * a.cfg.sp_rpm):
-                    report[a.cfg.joint]["rest"] = True
-                    pending.remove((ln, a))
-            if pending:
-                time.sleep(0.005)
-        for ln, a in pending:
-            report[a.cfg.joint]["rest"] = f"still moving after {self._stop_time():.2f} s"
-        if v0_unconfirmed:  # no speed to watch: give them the whole stopping time
-            wait = deadline - self._clock()
-            if wait > 0:
-                time.sleep(wait)
-            for _, a in v0_unconfirmed:
+            a.drive.timeout_s = confirm_s
+
+        # 1. V0 everywhere, then its confirmations (answers of a cycle cut short come first: skipped)
+        waits = self._send_all("V", 0, "V0", [(ln, list(ln.axes)) for ln in self._lines], dead, report, timeline, skip_due=True)
+        self._await_all(waits, clock() + confirm_s, "V0", dead, report, timeline, confirm_s)
+        moving = [(ln, a) for ln in self._lines for a in ln.axes
+                  if ln.port not in dead and report[a.cfg.joint]["V0"] in ("ok", SENT_UNCONFIRMED)]
+        unconfirmed = [(ln, a) for ln in self._lines for a in ln.axes
+                       if ln.port not in dead and report[a.cfg.joint]["V0"] not in ("ok", SENT_UNCONFIRMED)]
+
+        # 2. rest: GN ~ 0, or the stopping time
+        deadline = clock() + self._stop_time()
+        while moving and clock() < deadline:
+            self._poll_rest(moving, dead, report, timeline)
+            if moving:
+                self._wait_until(min(deadline, clock() + 0.005))
+        for ln, a in moving:
+            report[a.cfg.joint]["rest"] = "port lost" if ln.port in dead else f"still moving after {self._stop_time():.2f} s"
+        if unconfirmed:  # no speed to watch: give them the whole stopping time
+            self._wait_until(deadline)
+            for _, a in unconfirmed:
                 report[a.cfg.joint]["rest"] = "unknown (V0 not confirmed)"
+
+        # 3. DI where configured, all ports at once
+        for a in self._axes:
+            if not a.cfg.disable_on_stop:
+                report[a.cfg.joint]["DI"] = "kept enabled (disable_on_stop = false)"
+        targets = [(ln, [a for a in ln.axes if a.cfg.disable_on_stop]) for ln in self._lines]
+        waits = self._send_all("DI", None, "DI", targets, dead, report, timeline, skip_due=False)
+        self._await_all(waits, clock() + confirm_s, "DI", dead, report, timeline, confirm_s)
+
+        # 4. final positions for the status (best effort; not from lines that stopped answering)
+        quiet = {ln.port for ln, _ in unconfirmed}
         for ln in self._lines:
-            for a in ln.axes:
-                r = report[a.cfg.joint]
-                if not a.cfg.disable_on_stop:
-                    r["DI"] = "kept enabled (disable_on_stop = false)"
-                    continue
-                if ln.port in dead:
-                    r["DI"] = "port lost"
-                    continue
-                try:
-                    a.drive.disable()
-                    r["DI"] = "ok"
-                except PortLost as exc:
-                    dead.add(ln.port)
-                    r["DI"] = f"port lost: {exc}"
-                except DriveError as exc:
-                    r["DI"] = f"not confirmed: {exc}"
-        for ln in self._lines:  # final positions for the status (best effort)
-            if ln.port in dead:
+            if ln.port in dead or ln.port in quiet:
                 continue
             for a in ln.axes:
                 try:
@@ -634,6 +668,133 @@ class DriveStreamer:
                     a.counts_meas, a.q_meas, a.meas_t = c, a.cfg.rad(c), self._clock()
                     a.ferr = None
         return report
+
+    def _send_all(self, cmd: str, arg, key: str, targets, dead: set, report: dict, timeline: list, skip_due: bool) -> dict:
+        """``cmd`` to every axis of ``targets`` (``[(line, axes)]``): per line one non-blocking
+        write of all its axes' commands, every line before any read. Returns per line what
+        :meth:`_await_all` waits for. ``skip_due``: the answers still due from a cycle cut short
+        are expected first (and skipped); otherwise unread input is dropped before the write."""
+        waits = {}
+        confirmed = self.config.stream.answer_mode == AnswerMode.ANSW2
+        for ln, axes in targets:
+            if not axes:
+                continue
+            if ln.port in dead:
+                for a in axes:
+                    report[a.cfg.joint][key] = "port lost"
+                continue
+            texts = [format_command(a.drive.node, cmd, arg) for a in axes]
+            data = b"".join(t.encode("ascii") + b"\r" for t in texts)
+            try:
+                skip = ln.outstanding if skip_due else 0
+                if not skip:
+                    ln.line.drain()
+                n = ln.line.write_nowait(data, " ".join(texts))
+            except PortLost as exc:
+                dead.add(ln.port)
+                for a in axes:
+                    report[a.cfg.joint][key] = f"port lost: {exc}"
+                continue
+            ln.outstanding = 0
+            t = self._clock()
+            for a in axes:
+                a.sent[cmd] = a.sent.get(cmd, 0) + 1
+                timeline.append({"t": t, "event": f"{key} {'sent' if n == len(data) else 'queued'}", "joint": a.cfg.joint})
+                if not confirmed:
+                    report[a.cfg.joint][key] = SENT_UNCONFIRMED
+            waits[ln] = {"unsent": data[n:], "expect": deque([None] * skip + (list(axes) if confirmed else [])), "axes": axes}
+        return waits
+
+    def _await_all(self, waits: dict, deadline: float, key: str, dead: set, report: dict, timeline: list, confirm_s: float):
+        """Finish what :meth:`_send_all` started, on every line at once, until ``deadline``:
+        the rest of a write a full output buffer did not take, and the answers (in order)."""
+        clock = self._clock
+        while True:
+            active, rfds, wfds = False, [], []
+            for ln, w in waits.items():
+                if ln.port in dead or not (w["unsent"] or w["expect"]):
+                    continue
+                try:
+                    if w["unsent"]:
+                        n = ln.line.write_nowait(w["unsent"], key)
+                        w["unsent"] = w["unsent"][n:]
+                        if not w["unsent"]:
+                            timeline.append({"t": clock(), "event": f"{key} sent", "joint": None})
+                    if w["expect"]:
+                        for text in ln.line.poll_lines():
+                            if text in ASYNC_ANSWERS:
+                                continue
+                            a = w["expect"].popleft()
+                            if a is not None:
+                                report[a.cfg.joint][key] = "ok" if text == OK else f"error: {text!r}"
+                                timeline.append({"t": clock(), "event": f"{key} {'ok' if text == OK else 'error'}",
+                                                 "joint": a.cfg.joint})
+                            if not w["expect"]:
+                                break
+                except PortLost as exc:
+                    dead.add(ln.port)
+                    for a in w["axes"]:
+                        if report[a.cfg.joint][key] in (None, SENT_UNCONFIRMED):
+                            report[a.cfg.joint][key] = f"port lost: {exc}"
+                    continue
+                if w["unsent"] or w["expect"]:
+                    active = True
+                    fd = ln.line.fileno()
+                    if fd is not None:
+                        (wfds if w["unsent"] else rfds).append(fd)
+            left = deadline - clock()
+            if not active or left <= 0:
+                break
+            wait = min(left, 0.002)
+            try:
+                if rfds or wfds:
+                    select.select(rfds, wfds, [], wait)
+                else:
+                    time.sleep(min(wait, 0.0005))
+            except (OSError, ValueError):  # a port closed under us: its read reports it
+                time.sleep(0.0005)
+        for ln, w in waits.items():
+            if ln.port in dead:
+                continue
+            for a in w["axes"]:
+                r = report[a.cfg.joint]
+                if w["unsent"] and r[key] in (None, SENT_UNCONFIRMED):
+                    r[key] = f"not sent: {ln.port} does not take output (XOFF held?)"
+                elif a in w["expect"]:
+                    r[key] = f"not confirmed: no answer within {confirm_s * 1e3:.0f} ms"
+                    timeline.append({"t": clock(), "event": f"{key} not confirmed", "joint": a.cfg.joint})
+
+    def _poll_rest(self, moving: list, dead: set, report: dict, timeline: list):
+        """One round of ``GN`` queries: one drive per line (the first in ``moving``), every line
+        written before any is read. Axes found at rest (or on a lost port) leave ``moving``;
+        the others go to its end, so every drive of a shared line gets its turn."""
+        chosen: dict = {}
+        for ln, a in moving:
+            if ln.port not in dead and ln.port not in chosen:
+                chosen[ln.port] = (ln, a)
+        started = []
+        for ln, a in chosen.values():
+            try:
+                started.append((ln, a, a.drive.start("GN")))
+            except PortLost:
+                dead.add(ln.port)
+            except DriveError:
+                pass
+        for ln, a, pending in started:
+            try:
+                rpm = int(a.drive.finish(pending))
+            except PortLost:
+                dead.add(ln.port)
+                continue
+            except (DriveError, ValueError):
+                continue
+            if abs(rpm) <= max(2.0, 0.01 * a.cfg.sp_rpm):
+                report[a.cfg.joint]["rest"] = True
+                timeline.append({"t": self._clock(), "event": "rest", "joint": a.cfg.joint})
+                moving.remove((ln, a))
+        polled = [(ln, a) for ln, a in chosen.values() if (ln, a) in moving]
+        keep = [x for x in moving if x not in polled] + polled
+        moving[:] = [x for x in keep if x[0].port not in dead]
 
     def _close_ports(self):
         for ln in self._lines:
@@ -662,13 +823,14 @@ class DriveStreamer:
                      "max_following_error_rad": d.max_following_error_rad, "disable_on_stop": d.disable_on_stop,
                      "sp_rpm": d.sp_rpm, "ac_per_s2": d.ac_per_s2, "dec_per_s2": d.dec_per_s2,
                      "commanded_rad": None, "commanded_counts": None, "measured_rad": None, "measured_counts": None,
-                     "measured_age_s": None, "following_error_rad": None, "status": None, "commands_sent": None}
+                     "measured_age_s": None, "following_error_rad": None, "status": None, "commands_sent": None,
+                     "clipped_steps": 0, "position_clipped_steps": 0}
                 if a is not None:
                     j.update(commanded_rad=a.q_cmd, commanded_counts=a.counts_cmd,
                              measured_rad=a.q_meas, measured_counts=a.counts_meas,
                              measured_age_s=None if a.meas_t is None else self._clock() - a.meas_t,
                              following_error_rad=a.ferr, status=a.status.as_dict() if a.status else None,
-                             commands_sent=dict(a.sent))
+                             commands_sent=dict(a.sent), clipped_steps=a.clipped, position_clipped_steps=a.pos_clipped)
                     for k in totals:
                         totals[k] += a.sent[k]
                 joints.append(j)
@@ -703,6 +865,8 @@ class DriveStreamer:
                 "thread_priority": self._priority,
                 "cycles": self._cycles,
                 "overruns": self._overruns,
+                "clipped_steps": self._clipped_steps,
+                "position_clipped_steps": self._pos_clipped_steps,
                 "last_cycle_age_s": last_cycle_age,
                 "period": _stats_ms(periods),
                 "jitter": _stats_ms(np.abs(late)),
