@@ -4,6 +4,11 @@
     c = Client("http://127.0.0.1:8000")
     c.scenario("walkby"); c.run("start"); print(c.state()["region"])
     c.set_params(sigma_thre=0.05)
+
+``token`` (printed by ``riskspace serve``, or ``RISKSPACE_TOKEN``) is sent with every request as
+``Authorization: Bearer TOKEN``: arming the drives always needs it, and every change does when the
+server is bound beyond loopback. The client sends no ``Origin`` (it is not a browser), so the
+server's Origin check lets it through; its ``Host`` is the URL's.
 """
 
 from __future__ import annotations

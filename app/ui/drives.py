@@ -337,12 +337,9 @@ class DrivePanel:
                 conf.modal.close()
         except Exception:  # noqa: BLE001 - the browser has gone
             pass
-        if why:
-            self.notify(None if client_id is None else self._client(conf), "Drives", why, "blue")
-
-    @staticmethod
-    def _client(conf):
-        return conf.elements.get("client")
+        client = conf.elements.get("client")
+        if why and client is not None:  # only that browser (None would tell every browser)
+            self.notify(client, "Drives", why, "blue")
 
     def forget(self, client_id):
         """The browser disconnected: its dialog goes with it."""
