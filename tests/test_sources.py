@@ -195,7 +195,7 @@ def osc():
     from pythonosc.udp_client import SimpleUDPClient
 
     rc, sink = RejectCounter(), Collector()
-    src = OscSource("127.0.0.1", 0, sink, rc).start()
+    src = OscSource("127.0.0.1", 0, sink, rc, timeout_s=0.25).start()  # a loaded test machine: no partial frames
     yield src, sink, rc, SimpleUDPClient("127.0.0.1", src.port)
     src.stop()
 
