@@ -8,8 +8,8 @@ including ``body_size``, ``duplicate_t`` and ``out_of_order`` -- the drops of th
 intake, :data:`~app.skeleton.format.DROP_REASONS` (``superseded``, ``rate``, ``not_allowed``,
 ``senders``), plus the source-level codes ``osc_parse``, ``osc_address``, ``osc_joint``,
 ``osc_value``, ``io`` and ``internal``). Every frame handed to the sink is counted with
-``rejects.accept()``, every datagram or frame that is not by exactly one reason. A thread-backed source
-never lets an exception escape its loop: bad input is counted, an exception raised by the sink
+``rejects.accept()``, every datagram or frame that is not by exactly one reason. A
+thread-backed source never lets an exception escape its loop: bad input is counted, an exception raised by the sink
 is logged and counted in the source's ``sink_errors``, and the loop goes on.
 
 * :class:`UdpSource` -- one ``skel/1`` JSON object per UDP datagram.
@@ -34,8 +34,9 @@ is logged and counted in the source's ``sink_errors``, and the loop goes on.
 Bounded intake (the network sources, :class:`UdpSource` and :class:`OscSource`): a sender can
 flood the port, but the sink never sees more than ``max_rate_hz`` frames per second per
 *stream* (a stream = one sender address and sensor for UDP; one sensor and body set for OSC),
-and every datagram that is not delivered is counted in the reject counter by reason (on Linux even those
-the kernel dropped because the socket's buffer was full: ``kernel``, read from /proc/net/udp):
+and every datagram that is not delivered is counted in the reject counter by reason (on Linux
+even those the kernel dropped because the socket's buffer was full: ``kernel``, read from
+/proc/net/udp):
 
 1. the receiving thread drains the socket in non-blocking batches (``recvfrom_into``; Python
    has no ``recvmmsg``) and does the cheap checks first: the sender allow-list
@@ -55,8 +56,8 @@ the kernel dropped because the socket's buffer was full: ``kernel``, read from /
    thread wakes up for it). A first frame after a quiet spell is delivered at once, so a
    30 Hz Kinect sees no added latency with the default 120 Hz.
 
-So per datagram: ``datagrams + kernel_drops == accepted + rejects.total + pending`` (``pending``: frames in
-slots). At most :data:`MAX_STREAMS` streams are held (a new one beyond that, while all are
+So per datagram: ``datagrams + kernel_drops == accepted + rejects.total + pending``
+(``pending``: frames in slots). At most :data:`MAX_STREAMS` streams are held (a new one beyond that, while all are
 busy, is dropped as ``senders``). :class:`FileSource` and :class:`ApiSource` check the ``t``
 order too (per sensor) but are not rate limited (a file replays at its own pace; the API has
 its own bounds).
@@ -279,6 +280,7 @@ class _Buckets:
         self.total_hz = _check_rate("max_total_hz", total_hz)
         self._b: dict = {}
         self._all = [_burst(self.total_hz or 0.0), -math.inf]
+        self._pruned_s = -math.inf
 
     def take(self, sender, cost: float, now: float) -> bool:
         if self.rate_hz and not self._take_sender(sender, cost, now):
@@ -301,10 +303,11 @@ class _Buckets:
     def _take_sender(self, sender, cost: float, now: float) -> bool:
         b = self._b.get(sender)
         if b is None:
-            if len(self._b) >= MAX_SENDERS:
+            if len(self._b) >= MAX_SENDERS and now - self._pruned_s > 1.0:  # prune at most once a second
+                self._pruned_s = now
                 for k in [k for k, v in self._b.items() if now - v[1] > 1.0]:
                     del self._b[k]
-                if len(self._b) >= MAX_SENDERS:
+            if len(self._b) >= MAX_SENDERS:
                     sender = "*"  # a shared bucket for everyone beyond the table
             b = self._b.get(sender)
             if b is None:
@@ -434,9 +437,10 @@ class UdpSource(_Delivering):
     ``oversized`` via :func:`parse_frame`. ``allow``: sender IPs / networks (others are
     ``not_allowed``); ``max_rate_hz``: frames per second per stream handed to the sink (None:
     no limit); ``max_datagram_hz`` / ``max_total_hz``: datagram budgets per sender / for all
-    senders, before decoding (None: no limit); ``clock``: the receiver's clock (``received_s`` and the rate limit; tests inject
-    one). The thread waits at most ``poll_s`` at a time, so :meth:`stop` returns within
-    ~poll_s."""
+    senders, before decoding (None: no limit); ``clock``: the receiver's clock (``received_s``
+    and the rate limit; tests inject one). The thread waits at most ``poll_s`` at a time, so
+    :meth:`stop` returns within ~poll_s. :meth:`stats` adds ``datagrams``, ``kernel_drops``
+    and the intake's figures."""
 
     kind = "udp"
 
@@ -487,8 +491,8 @@ class UdpSource(_Delivering):
         return self._thread is not None and self._thread.is_alive()
 
     def stats(self) -> dict:
-        return {**super().stats(), "datagrams": self.datagrams, "kernel_drops": self.kernel_drops, "allow": None if self.allow is None else repr(self.allow),
-                "intake": self.intake.stats()}
+        return {**super().stats(), "datagrams": self.datagrams, "kernel_drops": self.kernel_drops,
+                "allow": None if self.allow is None else repr(self.allow), "intake": self.intake.stats()}
 
     def _run(self) -> None:
         buf = bytearray(UDP_BUFFER_BYTES)
@@ -860,8 +864,8 @@ class FileSource(_Delivering):
 
     ``realtime``: frame k is delivered ``(t_k - t_0) / speed`` seconds after the first;
     otherwise as fast as possible. A frame whose ``t`` is not newer than the last accepted one
-    of its sensor is refused (``duplicate_t`` / ``out_of_order``, counted with its line). ``loop``:
-    start again at the end; pass n's stamps are shifted by n x (file duration + one mean frame
+    of its sensor is refused (``duplicate_t`` / ``out_of_order``, counted with its line).
+    ``loop``: start again at the end; pass n's stamps are shifted by n x (file duration + one mean frame
     period) so ``t`` keeps increasing (the frame's ``t_s`` is the only field changed). Invalid
     lines are counted (message ``NAME:LINE: ...``) and skipped; a line longer than
     :data:`MAX_FRAME_BYTES` is ``oversized`` and skipped without being read into memory whole.
@@ -1094,8 +1098,8 @@ def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
     ``sim:NAME`` -> None (the engine drives simulated scenarios; NAME is checked). ``kw`` go to
     the source (file: realtime, loop, speed; udp: poll_s, allow, max_rate_hz, max_datagram_hz,
     max_total_hz, clock; osc: sensor, timeout_s, units, poll_s, group_s, allow, max_rate_hz,
-    max_datagram_hz, max_total_hz). udp and osc take ``?allow=IP,IP/NN,...`` in the spec: datagrams from any
-    other sender are dropped (``not_allowed``). Raises ParamError naming the valid forms."""
+    max_datagram_hz, max_total_hz). udp and osc take ``?allow=IP,IP/NN,...`` in the spec:
+    datagrams from any other sender are dropped (``not_allowed``). Raises ParamError naming the valid forms."""
     if not isinstance(spec, str) or ":" not in spec:
         raise _spec_error(spec, "missing KIND:")
     kind, _, rest = spec.partition(":")
