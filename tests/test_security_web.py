@@ -688,3 +688,57 @@ def test_token_is_offered_only_to_a_browser_on_this_computer(browser_ui, monkeyp
         monkeypatch.setattr(guard, "peer", lambda server, cid, info=info: info)
         assert (ui._offer_token(client) == TOKEN) is offered, info
         assert offered or ui._offer_token(client) == ""
+
+
+def _in_thread(coro_fn):
+    """asyncio.run in its own thread (Playwright's sync API owns this thread's event loop)."""
+    import threading
+
+    out: dict = {}
+
+    def run():
+        try:
+            asyncio.run(coro_fn())
+        except BaseException as exc:  # noqa: BLE001 - re-raised below
+            out["exc"] = exc
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(60)
+    if "exc" in out:
+        raise out["exc"]
+
+
+def test_a_browser_that_never_sent_a_camera_message_changes_nothing(browser_ui):
+    """viser runs no callbacks for such a client but would store and broadcast its values (the
+    operator's next edit then applied them). On loopback, where changes need no token, its
+    updates are dropped too; the same browser, once it sent its camera, is heard."""
+    eng, server = browser_ui["engine"], browser_ui["ui"]
+    slider = server.tuning.controls["dbar_J_deg"]
+    uuid = server.element_id(slider)
+    before = slider.value
+    target = 20.0 if before != 20.0 else 25.0
+    origin = f"http://127.0.0.1:{server.port}"
+    known = set(server.server.get_clients())
+
+    async def go():
+        b = Browser(server.port, origin)
+        b.ws = await _ws_open(server.port, origin)
+        try:
+            await b.until(lambda m: m.get("type") == "GuiSliderMessage" and m.get("uuid") == uuid)
+            await b.send(vm.GuiUpdateMessage(uuid, {"value": target}))
+            await b.drain()
+            assert slider.value == before and eng.params["dbar_J_deg"] == before
+            await b.send(CAMERA)
+            t0 = time.monotonic()
+            while not set(server.server.get_clients()) - known and time.monotonic() - t0 < 10:
+                await asyncio.sleep(0.05)
+            await b.send(vm.GuiUpdateMessage(uuid, {"value": target}))
+            t0 = time.monotonic()
+            while eng.params["dbar_J_deg"] != target and time.monotonic() - t0 < 15:
+                await asyncio.sleep(0.05)
+        finally:
+            await b.ws.close()
+
+    _in_thread(go)
+    assert eng.params["dbar_J_deg"] == target

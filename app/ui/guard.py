@@ -12,8 +12,9 @@
    place (a viser upgrade that moved the call): the UI then refuses to start rather than run open.
 
 2. **Messages from a browser that may not change anything are dropped before viser applies
-   them.** viser stores a GUI value and broadcasts it to every browser *before* callbacks run, so
-   a check in a callback is too late. :func:`install_message_filter` puts ``allow(client_id,
+   them.** viser stores a GUI value and broadcasts it to every browser *before* callbacks run (and
+   runs no callbacks at all for a browser that has not sent its first camera message), so a check
+   in a callback is too late. :func:`install_message_filter` puts ``allow(client_id,
    message)`` in front of viser's server-level dispatch (shared widgets, scene events, share
    requests); a refused GUI update is answered, to that browser only, with the stored value so
    its control goes back. Per-browser widgets (``client.gui``: the unlock box, the arm
@@ -123,7 +124,11 @@ def install_message_filter(server, may_change, allowed_uuids=lambda: (), on_refu
             handle = gui._gui_input_handle_from_uuid.get(message.uuid)
             if handle is None:
                 return await inner(client_id, message)  # not a shared widget: nothing to apply here
-            if message.uuid in allowed_uuids() or may_change(client_id):
+            if message.uuid in allowed_uuids():
+                return await inner(client_id, message)
+            # viser runs no callbacks for a browser before its first camera message, but would
+            # still store and broadcast its value: such a value is never a change anyone made
+            if may_change(client_id) and client_id in server.get_clients():
                 return await inner(client_id, message)
             _restore(server, client_id, message.uuid, handle)
         elif may_change(client_id):
