@@ -742,3 +742,19 @@ def test_a_browser_that_never_sent_a_camera_message_changes_nothing(browser_ui):
 
     _in_thread(go)
     assert eng.params["dbar_J_deg"] == target
+
+
+def test_the_ui_refuses_to_start_unguarded(monkeypatch):
+    """If viser stopped going through the guard (an upgrade), the UI does not start open."""
+    from viser.infra import _infra
+
+    from app.ui import guard
+    from app.ui.app import UiServer
+
+    eng = Engine(EngineConfig(rate_hz=200, realtime=False, scenario="walkby", source="sim:walkby"))
+    with pytest.raises(RuntimeError, match="unguarded"):
+        monkeypatch.setattr(_infra, "websockets", websockets)  # viser's own, unguarded
+        UiServer(eng, host="127.0.0.1", port=0)
+    monkeypatch.setattr(guard, "check_installed", lambda: None)  # only the live probe left
+    with pytest.raises(RuntimeError, match="did not answer"):
+        UiServer(eng, host="127.0.0.1", port=0)

@@ -141,6 +141,11 @@ class UiServer:
         self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
         self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
         guard.register_policy(self.port, policy)
+        try:
+            guard.self_test(host, self.port)
+        except Exception:
+            self.server.stop()
+            raise
         if lock_changes is None:
             lock_changes = not is_loopback(host)
         self.host = host

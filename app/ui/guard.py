@@ -9,7 +9,8 @@
    single GUI message), then served by viser as before. Extra allowed origins/hosts are
    registered per port (:func:`register_policy`); without an entry the default rules apply, so
    nothing is ever served unchecked. :func:`check_installed` raises if the stand-in is not in
-   place (a viser upgrade that moved the call): the UI then refuses to start rather than run open.
+   place and :func:`self_test` asks the running server for a foreign Host (a viser upgrade that
+   moved the call fails it): the UI then refuses to start rather than run open.
 
 2. **Messages from a browser that may not change anything are dropped before viser applies
    them.** viser stores a GUI value and broadcasts it to every browser *before* callbacks run (and
@@ -98,6 +99,25 @@ def check_installed() -> None:
     if _infra.websockets is not _STAND_IN:
         raise RuntimeError("the UI's Origin/Host guard is not installed in viser's websocket server "
                            "(viser changed?): refusing to serve the UI unguarded")
+
+
+def self_test(host: str, port: int, timeout_s: float = 5.0) -> None:
+    """Ask the running server, over its own socket, for a page with a foreign Host: the guard
+    answers 421. Anything else (a viser that no longer goes through the stand-in) raises."""
+    import http.client
+
+    target = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1", "[::]": "::1"}.get(host, host.strip("[]"))
+    conn = http.client.HTTPConnection(target, port, timeout=timeout_s)
+    try:
+        conn.putrequest("GET", "/", skip_host=True)
+        conn.putheader("Host", f"guard-self-test.invalid:{port}")
+        conn.endheaders()
+        status = conn.getresponse().status
+    finally:
+        conn.close()
+    if status != 421:
+        raise RuntimeError(f"the UI's Origin/Host guard did not answer on port {port} (HTTP {status}): "
+                           "refusing to serve the UI unguarded")
 
 
 install()
