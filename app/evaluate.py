@@ -279,7 +279,7 @@ def format_markdown(s: dict) -> str:
     for m in s["motions"]:
         verdict = "avoidable" if m["avoidability_avoidable"] else f"**unavoidable** ({m['avoidability_criterion']})"
         lines.append(f"- **{m['name']}** ({m['duration_s']:.1f} s, {m['frames']} frames): {m['description']}. "
-                     f"*{verdict}*: {m['avoidability_reason']}; best possible clearance "
+                     f"*{verdict}*: {m['avoidability_reason']}; best possible clearance (coarse DP estimate) "
                      f"{_fmt(m['avoidability_best_clearance_m'], '{:.3f}')} m.")
     return "\n".join(lines) + "\n"
 

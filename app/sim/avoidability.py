@@ -239,7 +239,7 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
     shoulder = arm.fixed_a[-1] if len(arm.fixed) else np.zeros(3)
 
     # (a) fixed geometry
-    fixed_best, fixed_at = math.inf, None
+    fixed_best, fixed_at, first = math.inf, None, None
     for i, (pa, pb, pr, lab) in enumerate(people):
         if not len(pr):
             continue
@@ -247,17 +247,19 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
         k = np.unravel_index(int(np.argmin(d)), d.shape)
         if d[k] < fixed_best:
             fixed_best, fixed_at = float(d[k]), (i, int(k[0]), int(k[1]))
-        if fixed_best < margin:
-            break
+        if first is None and d[k] < margin:
+            first = (i, int(k[0]), int(k[1]), float(d[k]))
     fixed_clear = min(fixed_best, CAP_M)
-    if fixed_best < margin:
-        i, c, p = fixed_at
+    if first is not None:
+        i, c, p, d1 = first
         cap = arm.names[arm.fixed[c]]
         bone = people[i][3][p]
+        j, c2, p2 = fixed_at
         return Avoidability(False, "fixed_geometry",
-                            f"{bone} comes within {fixed_best:.3f} m of {cap} (fixed: no joint moves it) at t = "
-                            f"{times[i]:.2f} s, < 0.5 d̄_C = {margin:.3f} m",
-                            float(times[i]), bone, cap, margin, min(fixed_best, CAP_M), fixed_clear, None)
+                            f"{bone} comes within {d1:.3f} m of {cap} (fixed: no joint moves it) at t = "
+                            f"{times[i]:.2f} s, < 0.5 d̄_C = {margin:.3f} m; closest {fixed_best:.3f} m "
+                            f"({people[j][3][p2]}, {arm.names[arm.fixed[c2]]}) at t = {times[j]:.2f} s",
+                            float(times[i]), bone, cap, margin, fixed_clear, fixed_clear, None)
 
     # reaction onset: the first frame within d̄_C of the nominal arm
     mv = arm.movable
@@ -373,8 +375,8 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
             worst = (float(d[c, p]), lab[p], arm.names[mv[c]], float(times[i]))
     dmin, bone, cap, tb = worst
     if fail_k == 0:
-        why = (f"the person enters the buffer at t = {t_on:.2f} s already within {dmin:.3f} m of {cap} "
-               f"({bone}) -- no time to react (< {margin:.3f} m)")
+        why = (f"the person enters the buffer at t = {t_on:.2f} s and is within {dmin:.3f} m of {cap} ({bone}) "
+               f"{tb - t_on:.3f} s later, before the arm can move a grid cell: no time to react (< {margin:.3f} m)")
     else:
         why = (f"from t = {tk:.2f} s no pose reachable within the joint speed/acceleration limits since the onset "
                f"at {t_on:.2f} s keeps {margin:.3f} m: the best keeps {max(best, -1.0):.3f} m ({bone} at {cap}, t = {tb:.2f} s)")

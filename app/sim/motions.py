@@ -24,8 +24,8 @@ Motions (:data:`MOTIONS`, :func:`builtin_motions`), ~8-12 s each:
   (``jab_2ms``, 2 m/s), three times, holding each jab 0.4 s.
 * ``limb_in_path`` -- from the front-right, rests the right hand on the triangle's lower-right
   corner (in the task path) for ~6 s.
-* ``lean_over`` -- stands 0.95 m in front and leans the torso 0.75 rad forward over the arm,
-  hands on an imaginary table either side of it, for 4 s.
+* ``lean_over`` -- stands 1.05 m in front and leans the torso 1.0 rad forward over the arm (the
+  head ends ~0.3 m above the wrist), hands on an imaginary table either side of it, for 4 s.
 * ``two_people`` -- two people walk in from front-left and front-right and reach for the elbow
   and the tool from both sides, twice.
 * ``creep_to_base`` -- creeps at 0.12 m/s straight at the pedestal until the torso axis is
@@ -402,18 +402,18 @@ def limb_in_path() -> Motion:
 
 
 def lean_over() -> Motion:
-    pos = np.array([0.95, 0.10, 0.0])
+    pos = np.array([1.05, 0.10, 0.0])
     yaw = _facing(pos, (0.0, 0.0))
-    table = {"Right": np.array([0.45, 0.38, 0.86]), "Left": np.array([0.45, -0.24, 0.86])}
+    table = {"Right": np.array([0.50, 0.40, 0.82]), "Left": np.array([0.50, -0.22, 0.82])}
     rest = person_pose(pos, yaw)
 
     def bodies(t):
         s = min_jerk((t - 1.5) / 2.0) - min_jerk((t - 7.5) / 2.0)
         hands = {side: (1 - s) * rest[_I["Hand" + side]] + s * table[side] for side in ("Right", "Left")}
-        return [(1, posture(pos, yaw, lean_rad=0.75 * s, hands=hands))]
+        return [(1, posture(pos, yaw, lean_rad=1.0 * s, hands=hands))]
 
-    return Motion("lean_over", "stands 0.95 m in front and leans 0.75 rad forward over the arm, hands on a table either "
-                  "side of it, for 4 s", _frames(10.0, bodies))
+    return Motion("lean_over", "stands 1.05 m in front and leans 1.0 rad forward over the arm (head above the wrist), "
+                  "hands on a table either side of it, for 4 s", _frames(10.0, bodies))
 
 
 def two_people() -> Motion:
