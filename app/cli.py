@@ -214,8 +214,13 @@ def _cmd_evaluate(args) -> int:
     overrides = P.parse_assignments(args.set or [])
     motions = select_motions(args.motions, args.only, args.duration)
     t0 = time.perf_counter()
+    camera = None
+    if args.camera:
+        from app.skeleton.calibration import load_extrinsics
+
+        camera = load_extrinsics(Path(args.camera))
     result = evaluate(motions, parse_controllers(args.controllers), args.task, overrides, jobs=args.jobs,
-                      rate_hz=args.rate, progress=not args.quiet)
+                      rate_hz=args.rate, progress=not args.quiet, camera_T_robot=camera)
     paths = write_outputs(result, args.out)
     print(paths["md"].read_text())
     print(f"wrote {paths['json']}, {paths['md']}, {paths['png']} ({time.perf_counter() - t0:.1f} s)")
@@ -306,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--duration", type=float, metavar="S", help="cut every motion to its first S seconds")
     ev.add_argument("--export-motions", metavar="DIR", help="write the motions as NDJSON files into DIR (then exit unless --out)")
     ev.add_argument("--out", metavar="DIR", help="output folder (created if missing)")
+    ev.add_argument("--camera", help="TOML with the camera->robot 4x4, for motions recorded in the camera frame")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(fn=_cmd_evaluate)
     return ap

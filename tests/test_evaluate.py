@@ -104,6 +104,19 @@ def test_a_hand_appearing_on_the_tool_is_unavoidable():
     assert not av.avoidable and av.criterion == "reachability" and av.onset_s == 0.0
 
 
+def test_a_slow_hand_stopping_at_the_tool_is_avoidable_by_retreating():
+    """The DP path: the hand ends 3 cm from the tool at its nominal pose, slowly (~0.3 m/s), far
+    from the pedestal and the shoulder: the arm can move away."""
+    from app.sim.scenarios import min_jerk
+
+    tool = np.array([0.548, 0.0, 0.979])
+    poses = [person_pose(np.array([1.0, -0.25, 0.0]), math.pi,
+                         reach={"Right": (tool + [0.0, -0.12, 0.0], min_jerk(k / 60.0))}) for k in range(90)]
+    av = analyse(_frames(poses), task="hold")
+    assert av.avoidable and av.onset_s is not None and av.onset_s > 0.0
+    assert av.best_clearance_m >= av.margin_m
+
+
 def test_controllers_come_from_the_params_table():
     assert parse_controllers(None) == list(P.CONTROLLERS)
     with pytest.raises(ParamError, match="choose from"):

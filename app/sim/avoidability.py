@@ -63,17 +63,23 @@ from numba import njit
 
 from app.geometry.distance_numba import segment_distance_pair, segment_distances_numba
 from app.skeleton.frame import NOT_TRACKED
-from app.skeleton.joints import DEFAULT_RADII_M, KINECT_V1_BONES, KINECT_V1_JOINTS
+from app.skeleton.joints import DEFAULT_RADII_M, SENSOR_MAPS
 
 DT_S = 0.1  # DP step [s]
 CAP_M = 0.5  # clearances above this are "far" (bones farther than the arm's reach + CAP are skipped)
 GRID_JOINTS = (0, 1, 3)  # shoulder yaw, shoulder pitch, elbow
 
-_IDX = {n: k for k, n in enumerate(KINECT_V1_JOINTS)}
-_BA = np.array([_IDX[a] for a, _, _ in KINECT_V1_BONES])
-_BB = np.array([_IDX[b] for _, b, _ in KINECT_V1_BONES])
-_BR = np.array([DEFAULT_RADII_M[c] for _, _, c in KINECT_V1_BONES])
-_BNAME = tuple(f"{a}-{b}" for a, b, _ in KINECT_V1_BONES)
+
+
+@lru_cache(maxsize=None)
+def _bones(sensor: str):
+    """(parent index, child index, radius, name) arrays of a sensor's bones (the human model's)."""
+    m = SENSOR_MAPS[sensor]
+    a = np.array([i for i, _ in m.bones])
+    b = np.array([j for _, j in m.bones])
+    r = np.array([DEFAULT_RADII_M[c] for c in m.limbs])
+    names = tuple(f"{m.joints[i]}-{m.joints[j]}" for i, j in m.bones)
+    return a, b, r, names
 
 
 @dataclass(frozen=True)
@@ -98,21 +104,26 @@ class Avoidability:
 
 
 # ------------------------------------------------------------------------------ people
-def _people(frame):
-    """Bone capsules of every body of a frame: (a (B,3), b (B,3), r (B,), labels). Bones with a
-    not-tracked end are dropped (as the human model does); coordinates in metres, robot frame."""
-    if frame.frame != "robot" or frame.sensor != "kinect_v1":
-        raise ConfigError("avoidability: motions must be kinect_v1 frames in the robot frame")
+def _people(frame, camera_T_robot=None):
+    """Bone capsules of every body of a frame: (a (B,3), b (B,3), r (B,), labels), robot frame,
+    metres. Bones with a not-tracked end are dropped (as the human model does); camera-frame
+    frames need ``camera_T_robot`` (4x4, robot <- camera)."""
     scale = 1e-3 if frame.units == "mm" else 1.0
+    if frame.frame == "camera" and camera_T_robot is None:
+        raise ConfigError("avoidability: a camera-frame motion needs the camera->robot extrinsics")
+    ia, ib, br, names = _bones(frame.sensor)
     A, B, R, L = [], [], [], []
     for body in frame.bodies:
         j = np.asarray(body.joints, float) * scale
+        if frame.frame == "camera":
+            T = np.asarray(camera_T_robot, float)
+            j = j @ T[:3, :3].T + T[:3, 3]
         st = np.asarray(body.state)
-        keep = (st[_BA] != NOT_TRACKED) & (st[_BB] != NOT_TRACKED)
-        A.append(j[_BA[keep]])
-        B.append(j[_BB[keep]])
-        R.append(_BR[keep])
-        L.extend(f"body{body.id}:{_BNAME[i]}" for i in np.flatnonzero(keep))
+        keep = (st[ia] != NOT_TRACKED) & (st[ib] != NOT_TRACKED)
+        A.append(j[ia[keep]])
+        B.append(j[ib[keep]])
+        R.append(br[keep])
+        L.extend(f"body{body.id}:{names[i]}" for i in np.flatnonzero(keep))
     if not A:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), []
     return np.vstack(A), np.vstack(B), np.concatenate(R), L
@@ -226,7 +237,8 @@ def nominal_q(task: str, t_s: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ the analysis
-def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: str = "triangle") -> Avoidability:
+def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: str = "triangle",
+            camera_T_robot=None) -> Avoidability:
     """Avoidability of a motion (a sequence of ``SkeletonFrame`` in time order; use the
     noise-free ``Motion.reference_frames``). See the module docstring for the rule."""
     arm = _arm()
@@ -234,7 +246,7 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
     margin = 0.5 * float(dbar_C_m)
     frames = [f for f in frames]
     times = np.array([f.t_s for f in frames], dtype=float)
-    people = [_people(f) for f in frames]
+    people = [_people(f, camera_T_robot) for f in frames]
     R = arm.radius
     shoulder = arm.fixed_a[-1] if len(arm.fixed) else np.zeros(3)
 
