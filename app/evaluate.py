@@ -170,7 +170,7 @@ def evaluate(motions, controllers=None, task: str = "triangle", overrides: dict 
         "rate_hz": rate_hz,
         "dbar_C_m": dbar,
         "margin_m": 0.5 * dbar,
-        "params": params,
+        "params": {k: v for k, v in params.items() if k != "controller"},
         "motions": motion_rows,
         "rows": rows,
         "totals": _totals(rows, controllers),
@@ -306,10 +306,12 @@ def plot_clearance(result: dict, path) -> None:
         ax = axes[i // ncol][i % ncol]
         for j, c in enumerate(ctrls):
             t, d = result["traces"][(name, c)]
-            ax.plot(t, np.clip(d, -0.2, 0.6), lw=1.0, color=colors[j % len(colors)], label=c)
+            ax.plot(t, np.clip(d, -0.2, 0.6), lw=1.0, color=colors[j % len(colors)], label=c)  # clipped at 0.6 m
         ax.axhline(margin, color="k", ls="--", lw=0.8)
         ax.axhline(0.0, color="r", lw=0.6)
         a = av[name]
+        if a.onset_s is not None:
+            ax.axvline(a.onset_s, color="0.5", ls=":", lw=0.8)  # the person enters the buffer of the nominal arm
         title = name
         if not a.avoidable:
             title += "  [UNAVOIDABLE]"
@@ -317,19 +319,20 @@ def plot_clearance(result: dict, path) -> None:
             if a.t_s is not None:
                 ax.axvline(a.t_s, color="r", ls=":", lw=1.0)
         ax.set_title(title, fontsize=9, color="k" if a.avoidable else "#b00000")
-        ax.set_ylim(-0.2, 0.6)
+        ax.set_ylim(-0.2, 0.65)
         dur = next((m["duration_s"] for m in s["motions"] if m["name"] == name), None)
         if dur:
             ax.set_xlim(0.0, dur)
         ax.grid(alpha=0.3)
         if i % ncol == 0:
             ax.set_ylabel("clearance [m]")
-        if i // ncol == nrow - 1:
+        if i + ncol >= len(motions):
             ax.set_xlabel("t [s]")
     for k in range(len(motions), nrow * ncol):
         axes[k // ncol][k % ncol].axis("off")
     axes[0][0].legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"clearance per controller (task {s['task']}); dashed: 0.5·d̄_C = {margin:g} m", fontsize=10)
+    fig.suptitle(f"clearance per controller (task {s['task']}; clipped at 0.6 m); dashed: 0.5·d̄_C = {margin:g} m; "
+                 "grey dotted: the person enters the buffer; red: unavoidable from there", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)

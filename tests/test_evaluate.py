@@ -142,6 +142,13 @@ def test_tiny_evaluation_is_byte_identical(tmp_path):
         assert r["ticks"] == 1501
 
 
+def test_parallel_jobs_give_the_serial_summary(tmp_path):
+    motions = [builtin_motion("jab_1ms").cut(0.6), builtin_motion("stand_far").cut(0.6)]
+    a = evaluate(motions, ["vic"], "hold", {}, jobs=1, progress=False)["summary"]
+    b = evaluate(motions, ["vic"], "hold", {}, jobs=2, progress=False)["summary"]
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
 def test_cli_writes_outputs_and_reads_exported_motions(tmp_path, capsys):
     from app.cli import main
 
