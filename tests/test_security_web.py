@@ -40,6 +40,25 @@ async def _ws_open(port: int, origin: str | None, host: str | None = None):
                                     host="127.0.0.1", port=port, open_timeout=10, max_size=None)
 
 
+def _in_thread(coro_fn):
+    """asyncio.run in its own thread (Playwright's sync API owns this thread's event loop)."""
+    import threading
+
+    out: dict = {}
+
+    def run():
+        try:
+            asyncio.run(coro_fn())
+        except BaseException as exc:  # noqa: BLE001 - re-raised below
+            out["exc"] = exc
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(60)
+    if "exc" in out:
+        raise out["exc"]
+
+
 def _raw_http(port: int, method: str, path: str, headers: dict, body: bytes | None = None):
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
     conn.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
@@ -86,7 +105,7 @@ def test_ui_websocket_refuses_a_foreign_origin(ui):
             assert first, origin
             await ws.close()
 
-    asyncio.run(go())
+    _in_thread(go)
 
 
 def test_ui_refuses_a_foreign_host(ui):
@@ -97,7 +116,7 @@ def test_ui_refuses_a_foreign_host(ui):
             await _ws_open(port, None, host=f"rebound.example:{port}")
         assert 400 <= e.value.response.status_code < 500
 
-    asyncio.run(go())
+    _in_thread(go)
     status, _ = _raw_http(port, "GET", "/", {"Host": f"rebound.example:{port}"})
     assert 400 <= status < 500
     status, body = _raw_http(port, "GET", "/", {"Host": f"127.0.0.1:{port}"})
@@ -182,7 +201,7 @@ def test_locked_browser_changes_are_never_stored_or_broadcast(ui):
             await operator.drain()
             assert not any(_updates(uuid)(m) and m["updates"].get("value") in (0.9, 0.8) for m in operator.seen)
 
-    asyncio.run(go())
+    _in_thread(go)
     assert eng.params["dbar_C_m"] == before_engine
     assert slider.value == before_shown and not slider.disabled
     assert server.server._share_tunnel is None
@@ -211,7 +230,7 @@ def test_unlocked_browser_changes_apply(ui):
             while eng.params["dbar_C_m"] != target and time.monotonic() - t0 < 15:
                 await asyncio.sleep(0.05)
 
-    asyncio.run(go())
+    _in_thread(go)
     assert eng.params["dbar_C_m"] == target
 
 
@@ -690,25 +709,6 @@ def test_token_is_offered_only_to_a_browser_on_this_computer(browser_ui, monkeyp
         assert offered or ui._offer_token(client) == ""
 
 
-def _in_thread(coro_fn):
-    """asyncio.run in its own thread (Playwright's sync API owns this thread's event loop)."""
-    import threading
-
-    out: dict = {}
-
-    def run():
-        try:
-            asyncio.run(coro_fn())
-        except BaseException as exc:  # noqa: BLE001 - re-raised below
-            out["exc"] = exc
-
-    t = threading.Thread(target=run)
-    t.start()
-    t.join(60)
-    if "exc" in out:
-        raise out["exc"]
-
-
 def test_a_browser_that_never_sent_a_camera_message_changes_nothing(browser_ui):
     """viser runs no callbacks for such a client but would store and broadcast its values (the
     operator's next edit then applied them). On loopback, where changes need no token, its
@@ -758,3 +758,18 @@ def test_the_ui_refuses_to_start_unguarded(monkeypatch):
     monkeypatch.setattr(guard, "check_installed", lambda: None)  # only the live probe left
     with pytest.raises(RuntimeError, match="did not answer"):
         UiServer(eng, host="127.0.0.1", port=0)
+
+
+def test_ui_messages_are_bounded(ui):
+    port = ui["ui"].port
+
+    async def go():
+        ws = await _ws_open(port, f"http://127.0.0.1:{port}")
+        await ws.send(b"\x00" * (2 << 20))
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as e:
+            async with asyncio.timeout(10):
+                while True:
+                    await ws.recv()
+        assert e.value.rcvd is not None and e.value.rcvd.code == 1009  # message too big
+
+    _in_thread(go)

@@ -73,7 +73,11 @@ def _guarded_request(inner):
     return process_request
 
 
+MAX_INCOMING_BYTES = 1 << 20  # viser allows 50 MB per browser message (renders, uploads: this UI uses neither)
+
+
 def _guarded_serve(handler, *args, process_request=None, **kwargs):
+    kwargs["max_size"] = min(kwargs.get("max_size") or MAX_INCOMING_BYTES, MAX_INCOMING_BYTES)
     return _ws_server.serve(handler, *args, process_request=_guarded_request(process_request), **kwargs)
 
 
