@@ -526,10 +526,16 @@ def fast_walkby() -> Motion:
     w1 = _Walk((0.90, -3.0, 0.0), (0.90, 3.0, 0.0), 2.0, t0=0.5, ta=0.6, stride=1.8)
     w2 = _Walk((0.90, 3.0, 0.0), (0.90, -3.0, 0.0), 2.0, t0=w1.t_end + 1.5, ta=0.6, stride=1.8)
 
+    y1, y2 = math.atan2(w1.u[1], w1.u[0]), math.atan2(w1.u[1], w1.u[0]) + math.pi
+
     def bodies(t):
-        if t < w1.t_end + 0.75:
-            return [(1, w1.pose(t, amp_scale=1.0))]
-        return [(1, w2.pose(t, amp_scale=1.0))]
+        if t <= w1.t_end:
+            return [(1, w1.pose(t))]
+        if t < w2.t0:  # turning round on the spot at the far end
+            p, _, s = w1.at(t)
+            yaw = y1 + (y2 - y1) * min_jerk((t - w1.t_end) / (w2.t0 - w1.t_end))
+            return [(1, person_pose(p, yaw, 2 * math.pi * s / w1.stride, 0.0))]
+        return [(1, w2.pose(t, yaw=y2))]
 
     return Motion("fast_walkby", "jogs past at 2 m/s along x = 0.90 m (the near arm swings a few cm from the tool at home), and back",
                   _frames(10.0, bodies))
