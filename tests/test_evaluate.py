@@ -67,6 +67,20 @@ def test_every_frame_parses_and_time_increases(library):
                 assert np.array_equal(ba.joints, bb.joints) and np.array_equal(ba.state, bb.state)
 
 
+def test_people_move_like_people(library):
+    """No teleporting joints: every joint of every tracked body moves < 6 m/s between frames
+    (a jog's swinging foot ~5 m/s), bodies keep their ids, nobody is under the floor."""
+    for m in library:
+        fr = m.reference_frames
+        for a, b in zip(fr[:-1], fr[1:]):
+            prev = {x.id: x.joints for x in a.bodies}
+            for x in b.bodies:
+                assert np.min(x.joints[:, 2]) > 0.0, m.name
+                if x.id in prev:
+                    v = np.linalg.norm(x.joints - prev[x.id], axis=1).max() / (b.t_s - a.t_s)
+                    assert v < 6.0, (m.name, b.t_s, v)
+
+
 def test_generators_are_deterministic():
     a, b = builtin_motion("noisy_sensor"), builtin_motion("noisy_sensor")
     assert a.to_ndjson() == b.to_ndjson()
