@@ -12,8 +12,8 @@ Outputs in ``--out DIR``:
 * ``summary.json`` -- ``rows``: one per motion x controller with the motion, the controller,
   the motion's physical avoidability (:mod:`app.sim.avoidability`: verdict, criterion, reason)
   and every field of the engine's report, plus ``clearance_over_dbar_C`` and ``meets_goal``
-  (for avoidable motions: no contact, clearance >= 0.5 d̄_C, joint speed and acceleration ratios
-  <= 1); ``motions``: each motion's description, duration and avoidability; ``params``: the
+  with ``goal_failures`` (for avoidable motions: no contact, clearance >= 0.5 d̄_C, joint speed
+  and acceleration ratios <= 1; None for unavoidable ones); ``totals`` per controller; ``motions``: each motion's description, duration and avoidability; ``params``: the
   parameter values used. Keys sorted, floats rounded to 6 decimals, no timings, no dates.
 * ``summary.md`` -- the same as a readable table.
 * ``clearance.png`` -- clearance over time per controller, one panel per motion, the 0.5 d̄_C
@@ -160,7 +160,9 @@ def evaluate(motions, controllers=None, task: str = "triangle", overrides: dict 
                    "avoidability_criterion": av.criterion, "avoidability_reason": av.reason,
                    "best_possible_clearance_m": av.best_clearance_m, **rep}
             row["clearance_over_dbar_C"] = None if clr is None else clr / dbar
-            row["meets_goal"] = _meets_goal(row, dbar) if av.avoidable else None
+            fails = _goal_failures(row, dbar) if av.avoidable else None
+            row["goal_failures"] = fails
+            row["meets_goal"] = None if fails is None else not fails
             rows.append(row)
             traces[(m.name, r.controller)] = (r.t_s, r.clearance_m)
     summary = {
@@ -179,16 +181,20 @@ def evaluate(motions, controllers=None, task: str = "triangle", overrides: dict 
             "avoidability": {m.name: results[m.name][0] for m in motions}}
 
 
-def _meets_goal(row: dict, dbar: float) -> bool:
-    """Issue 8's bar for an avoidable motion: no contact, clearance >= 0.5 d̄_C, speed and
-    acceleration within the limits (ratios <= 1 where the report has them)."""
+def _goal_failures(row: dict, dbar: float) -> list[str]:
+    """Issue 8's bar for an avoidable motion, as the list of what fails: contacts, clearance
+    below 0.5 d̄_C, joint speed or acceleration ratio above 1 (where the report has them)."""
+    out = []
+    if row.get("collisions", 0):
+        out.append(f"{row['collisions']} contact(s)")
     clr = row.get("min_distance_m")
-    ok = row.get("collisions", 0) == 0 and (clr is None or clr >= 0.5 * dbar - 1e-9)
-    for k in ("max_joint_speed_ratio", "max_joint_accel_ratio"):
+    if clr is not None and clr < 0.5 * dbar - 1e-9:
+        out.append(f"clearance {clr:.3f} m < {0.5 * dbar:.3f} m")
+    for k, label in (("max_joint_speed_ratio", "speed ratio"), ("max_joint_accel_ratio", "accel ratio")):
         v = row.get(k)
         if v is not None and v > 1.0 + 1e-9:
-            ok = False
-    return bool(ok)
+            out.append(f"{label} {v:.3f} > 1")
+    return out
 
 
 def _totals(rows, controllers) -> dict:
@@ -260,14 +266,16 @@ def format_markdown(s: dict) -> str:
              f"d̄_C = {dbar:g} m, goal margin 0.5·d̄_C = {s['margin_m']:g} m, loop {s['rate_hz']:g} Hz, headless "
              "(frames on the tick clock). Clearance = closest approach of any robot capsule to any person capsule "
              "over the run (negative: penetration). `avoidable`: physically avoidable from geometry and joint limits "
-             "alone (app/sim/avoidability.py); ✔/✘ in *goal*: contacts 0, clearance ≥ 0.5·d̄_C, speed and "
-             "acceleration ratios ≤ 1.", ""]
-    head = ["motion", "avoidable", "ctrl"] + [c[1] for c in MD_COLUMNS] + ["goal"]
+             "alone (app/sim/avoidability.py); *best*: the clearance its coarse search finds achievable (an estimate, "
+             "not a bound); ✔/✘ in *goal*: contacts 0, clearance ≥ 0.5·d̄_C, speed and acceleration ratios ≤ 1.", ""]
+    head = ["motion", "avoidable", "best [m]", "ctrl"] + [c[1] for c in MD_COLUMNS] + ["goal"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join("---" for _ in head) + "|")
     for r in s["rows"]:
         goal = "" if r.get("meets_goal") is None else ("✔" if r["meets_goal"] else "✘")
-        cells = [r["motion"], "yes" if r["avoidable"] else "**no**", r["controller"]]
+        best = r.get("best_possible_clearance_m")
+        cells = [r["motion"], "yes" if r["avoidable"] else "**no**",
+                 "≥0.5" if best is not None and best >= 0.5 else _fmt(best, "{:.3f}"), r["controller"]]
         cells += [_fmt(r.get(k), spec) for k, _, spec in MD_COLUMNS] + [goal]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Totals", ""]
@@ -278,6 +286,9 @@ def format_markdown(s: dict) -> str:
             lines.append(f"- **{c}**: {t['contacts']} contacts in {t['runs']} runs; on avoidable motions "
                          f"{t['avoidable_meeting_goal']}/{t['avoidable_runs']} meet the goal, "
                          f"{t['avoidable_with_contact']} with contact")
+    missed = [r for r in s["rows"] if r.get("goal_failures")]
+    lines += ["", "## Avoidable motions where the goal is missed", ""]
+    lines += [f"- {r['motion']} / {r['controller']}: {'; '.join(r['goal_failures'])}" for r in missed] or ["- none"]
     lines += ["", "## Motions and their avoidability", ""]
     for m in s["motions"]:
         verdict = "avoidable" if m["avoidability_avoidable"] else f"**unavoidable** ({m['avoidability_criterion']})"
