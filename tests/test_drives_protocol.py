@@ -118,6 +118,10 @@ def test_broadcast_reaches_every_drive_and_collides_when_they_all_answer(emu):
     everyone = McdcDrive(ser, None, 0.05)  # a query without node on a net: three answers at once
     with pytest.raises(DriveTimeout):
         everyone.position()
+    t0 = time.monotonic()  # the jumble may come after the 50 ms on a stalled machine: wait for it
+    while drives[0].line.noise_bytes == 0 and time.monotonic() - t0 < 2.0:
+        drives[0].line.drain()
+        time.sleep(0.005)
     assert drives[0].line.noise_bytes > 0
     assert drives[1].position() in range(0, 1001)
 

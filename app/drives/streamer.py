@@ -18,8 +18,9 @@ where the real one is (no jump); load and read back the limits (``LL`` lower/upp
 last; start streaming.
 
 **Streaming**, one thread, every period (5 ms): each joint's ``q`` from ``robot_state()``, clipped
-to the drive's limits, moved from the previous command by at most ``max_speed_rad_s x period``
-(a jump becomes a ramp at the speed limit), converted to counts and sent as ``LA<counts>`` +
+to the drive's limits, moved from the previous command by at most ``max_speed_rad_s x dt`` (``dt``
+the engine time since the previous sample, one to four periods; a jump becomes a ramp at the
+speed limit; cuts are counted in ``status()["clipped_steps"]``), converted to counts and sent as ``LA<counts>`` +
 ``M`` (``answer_mode = 2``: both confirmed "OK", request/response per line; ``answer_mode = 1``:
 silent ``LA`` per drive and one ``M`` per line, a broadcast when the line is shared). All ports
 are driven in lock step (each "round" sends one command on every port, then collects the
@@ -27,14 +28,17 @@ answers), so the axes get their setpoints together. Measured positions are read 
 robin (``readback_hz`` per drive, every tenth read an ``OST``) and checked against the
 following-error limit.
 
-**Stopping** (:meth:`disarm`, :meth:`estop`, and every interlock): streaming stops, every drive
-gets ``V0`` (it decelerates with its own DEC), the streamer waits until ``GN`` reads ~0 (or the
-stopping time has passed), then ``DI`` where ``disable_on_stop``. Interlocks: the control loop
-stalling (``tick``/``seq`` not advancing for ``loop_watchdog_ms``), a drive not answering or
-answering an error, a following error past its limit, a drive fault bit, the port vanishing
+**Stopping** (:meth:`disarm`, :meth:`estop`, and every interlock): streaming stops and every axis
+gets ``V0`` at once - one non-blocking write per port, every port before any answer is read, so
+a silent drive or a dead port delays no other axis (it decelerates with its own DEC); the
+confirmations of all ports are then read together, the streamer waits until ``GN`` reads ~0 (or
+the stopping time has passed), then ``DI`` where ``disable_on_stop``, again on all ports at once.
+Interlocks: the control loop stalling (``tick``/``seq`` not advancing for ``loop_watchdog_ms``), a
+drive not answering within ``answer_timeout_ms`` (on the streamer's clock) or answering an error,
+noise on a line, a following error past its limit, a drive fault bit, the port vanishing
 (OSError), the skeleton stale (``stale_braking``) for longer than ``stale_grace_s``, the process
 exiting (:meth:`shutdown`, also registered with atexit), and an internal error. Each stop is
-recorded with its cause and time; nothing re-arms by itself.
+recorded with its cause, the time it was decided and a timeline; nothing re-arms by itself.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ class DriveArmError(RiskspaceError):
 @dataclass(frozen=True)
 class StopCause:
     kind: str  # disarm | estop | shutdown | loop_stall | skeleton_stale | drive_timeout | drive_error | drive_fault
-    #            | following_error | port_lost | engine_error | internal_error
+    #            | line_noise | following_error | port_lost | engine_error | internal_error
     message: str
     joint: str | None = None
     port: str | None = None
@@ -599,7 +603,7 @@ class DriveStreamer:
                  "timeline": timeline or []}
         with self._pub:
             self._last_stop = entry
-            self._stops.append(entry)
+            self._stops.append({k: v for k, v in entry.items() if k != "timeline"})  # the timeline: last stop only
             self._armed_since = None
 
     def _wait_until(self, t: float):
