@@ -38,8 +38,8 @@ from every bone capsule of every person, at every frame. Two criteria, checked i
       best worst-case clearance any such trajectory keeps; with ``V_0 = c_0(q_on)``. If its
       maximum falls below ``m`` at some step, the motion is **unavoidable** from then (reason:
       when, which bone is closest to the best remaining configuration, how close). At step 0
-      that means the person was already within ``m`` of the arm when it entered the buffer
-      (no time to react).
+      that means the person came within ``m`` of the arm within Δt/2 + τ (75 ms) of entering
+      its buffer, before the arm could move one cell: no time to react.
 
 Otherwise the motion is **avoidable**, and ``best_clearance_m`` says by how much (capped at
 ``CAP_M``; a motion that never enters the buffer reports its smallest nominal clearance).
@@ -57,18 +57,16 @@ from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
-
-from app.errors import ConfigError
 from numba import njit
 
+from app.errors import ConfigError
 from app.geometry.distance_numba import segment_distance_pair, segment_distances_numba
 from app.skeleton.frame import NOT_TRACKED
 from app.skeleton.joints import DEFAULT_RADII_M, SENSOR_MAPS
 
 DT_S = 0.1  # DP step [s]
-CAP_M = 0.5  # clearances above this are "far" (bones farther than the arm's reach + CAP are skipped)
+CAP_M = 0.5  # clearances above this are "far" (reported as CAP_M; the distance kernel skips such pairs)
 GRID_JOINTS = (0, 1, 3)  # shoulder yaw, shoulder pitch, elbow
-
 
 
 @lru_cache(maxsize=None)
