@@ -254,3 +254,24 @@ def test_frames_and_status_decoding():
     with pytest.raises(ValueError):
         decode_gst("10x")
     assert McdcLine.of(ScriptedSerial()) is not None
+
+
+def test_a_host_stall_during_a_write_that_went_through_is_not_a_timeout(emu, monkeypatch):
+    """pyserial checks its write timeout after the bytes went out: a host thread descheduled for
+    longer than the write timeout right there got a "write timeout" for a command the drive had
+    received (an arming refused, a drive_timeout stop). The line writes the descriptor itself."""
+    import serial.serialutil
+
+    d = single(emu)
+    assert d.line.port.write_timeout == 0.1
+    stalled = [0.0]
+
+    def monotonic():  # every look at pyserial's clock comes 0.5 s later: a host that keeps stalling
+        stalled[0] += 0.5
+        return time.monotonic() + stalled[0]
+
+    monkeypatch.setattr(serial.serialutil.Timeout, "TIME", staticmethod(monotonic))
+    with pytest.raises(serial.serialutil.SerialTimeoutException):
+        d.line.port.write(b"GN\r")  # pyserial itself: a timeout although the bytes went out
+    d.line.drain()
+    assert d.enable() == "OK" and d.position() == 1234  # through the line: written, confirmed

@@ -172,6 +172,14 @@ class McdcLine:
             self._fd = port.fileno()
         except Exception:  # noqa: BLE001 - serial-likes without a file descriptor are polled
             self._fd = None
+        self._nonblocking = False  # pyserial opens ports O_NONBLOCK: then writes go straight to the descriptor
+        if self._fd is not None:
+            try:
+                import fcntl
+
+                self._nonblocking = bool(fcntl.fcntl(self._fd, fcntl.F_GETFL) & os.O_NONBLOCK)
+            except (ImportError, OSError, ValueError):
+                pass
         self.tx_bytes = 0
         self.rx_bytes = 0
         self.noise_bytes = 0  # non-printable bytes dropped
@@ -196,6 +204,13 @@ class McdcLine:
 
     # -- raw I/O
     def write(self, data: bytes, what: str):
+        """All of ``data``, or DriveTimeout when the port does not take it within its write
+        timeout. On a non-blocking descriptor the timeout counts only while bytes are left: a
+        host thread descheduled in the middle of a write that went through is not a timeout
+        (pyserial's own write raises one then)."""
+        if self._nonblocking:
+            self._write_fd(data, what)
+            return
         try:
             n = self.port.write(data)
             flush = getattr(self.port, "flush", None)
@@ -212,11 +227,35 @@ class McdcLine:
             raise DriveTimeout(f"{self.name}: only {n} of {len(data)} bytes of {what!r} written", command=what, port=self.name)
         self.tx_bytes += len(data)
 
+    def _write_fd(self, data: bytes, what: str):
+        view = memoryview(data)
+        limit = getattr(self.port, "write_timeout", None)
+        deadline = time.monotonic() + (0.1 if limit is None else float(limit))
+        while True:
+            try:
+                n = os.write(self._fd, view)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError as exc:
+                raise PortLost(f"{self.name}: port failed writing {what!r}: {exc}", command=what, port=self.name) from exc
+            self.tx_bytes += n
+            view = view[n:]
+            if not len(view):
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DriveTimeout(f"{self.name}: writing {what!r} timed out (XOFF held, or the port is stuck): "
+                                   f"{len(view)} of {len(data)} bytes not taken", command=what, port=self.name)
+            try:
+                select.select([], [self._fd], [], left)
+            except (OSError, ValueError) as exc:
+                raise PortLost(f"{self.name}: port failed writing {what!r}: {exc}", command=what, port=self.name) from exc
+
     def write_nowait(self, data: bytes, what: str) -> int:
         """Write without waiting: returns how many bytes the port took now (fewer than
         ``len(data)`` only when its output buffer is full, e.g. XOFF held). The stop writes V0 to
         every port this way, so that no port can delay another."""
-        if self._fd is None:
+        if not self._nonblocking:
             self.write(data, what)
             return len(data)
         try:
