@@ -8,4 +8,5 @@ Modules (one concept each):
 - :mod:`app.drives.bandwidth` — bytes per 5 ms cycle per port against its baud rate
 - :mod:`app.drives.emulator`  — :class:`DriveEmulator`, MCDC drives on pseudo-terminals
 - :mod:`app.drives.streamer`  — :class:`DriveStreamer`, arming, streaming and the interlocks
+- :mod:`app.drives.stop_bench` — fault -> last-axis V0 per fault kind against the emulator (``python -m app.drives.stop_bench``)
 """

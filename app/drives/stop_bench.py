@@ -35,6 +35,7 @@ KINDS = ("silent", "garbage", "overtemperature", "port_lost", "loop_stall")
 EXPECTED = {"silent": "drive_timeout", "garbage": "line_noise", "overtemperature": "drive_error", "port_lost": "port_lost",
             "loop_stall": "loop_stall"}
 TARGET_MS = 40.0
+STEADY_MS = 10.0  # a trial whose stream cycles all stayed within two periods: the machine did not hold the streamer up
 
 
 class BenchEngine:
@@ -78,7 +79,7 @@ def _inject(kind: str, emu, eng, joint: str):
         raise ValueError(kind)
 
 
-def run_trial(kind: str, joint: str, *, char_delay: bool = True, stream: dict | None = None, settle_s: float = 0.25) -> dict:
+def run_trial(kind: str, joint: str, *, char_delay: bool = True, stream: dict | None = None, settle_s: float = 0.15) -> dict:
     """One fault, measured. Returns ``{"kind", "joint", "stop", "detect_ms", "first_v0_ms",
     "last_v0_ms", "spread_ms", "axes", "ok"}`` (times from the fault, in ms); ``ok`` is False
     when the stop had another cause than the fault (the trial is not valid)."""
@@ -115,6 +116,9 @@ def run_trial(kind: str, joint: str, *, char_delay: bool = True, stream: dict | 
         got = [x for x in v0.values() if x is not None]
         ok = stop.get("kind") == EXPECTED[kind] and len(got) == len(reach)
         return {"kind": kind, "joint": joint, "ok": ok, "stop": stop.get("kind"),
+                "stream_max_period_ms": st["period"]["max_ms"], "overruns": st["overruns"],
+                # when the host wrote the V0s (streamer clock = time.monotonic), vs. when the drives executed them
+                "v0_written_ms": [(e["t"] - t_fault) * 1e3 for e in stop.get("timeline", []) if e["event"] == "V0 sent"],
                 "detect_ms": None if stop.get("t_decided") is None else (stop["t_decided"] - t_fault) * 1e3,
                 "first_v0_ms": min(got) if got else None, "last_v0_ms": max(got) if len(got) == len(reach) else None,
                 "spread_ms": (max(got) - min(got)) if got else None, "axes": v0}
@@ -124,7 +128,7 @@ def run_trial(kind: str, joint: str, *, char_delay: bool = True, stream: dict | 
         emu.close()
 
 
-def run(trials: int = 3, kinds=KINDS, *, char_delay: bool = True, stream: dict | None = None, max_attempts: int = 3,
+def run(trials: int = 3, kinds=KINDS, *, char_delay: bool = True, stream: dict | None = None, max_attempts: int = 5,
         progress=None) -> dict:
     """``trials`` valid trials per fault kind (the faulted joint rotates); the summary per kind
     has the maximum and median of fault -> last V0 and of the detection time."""
@@ -151,12 +155,18 @@ def run(trials: int = 3, kinds=KINDS, *, char_delay: bool = True, stream: dict |
         last = np.array([r["last_v0_ms"] for r in valid], dtype=float)
         det = np.array([r["detect_ms"] for r in valid], dtype=float)
         spread = np.array([r["spread_ms"] for r in valid], dtype=float)
+        after = last - det  # decision -> the last axis executed its V0
+        steady = np.array([r["last_v0_ms"] for r in valid if (r.get("stream_max_period_ms") or 0) <= STEADY_MS], dtype=float)
         out["summary"][kind] = {
             "stop": EXPECTED[kind], "trials": len(valid), "discarded": discarded,
             "detect_ms_median": float(np.median(det)) if det.size else None, "detect_ms_max": float(det.max()) if det.size else None,
             "last_v0_ms_median": float(np.median(last)) if last.size else None,
             "last_v0_ms_max": float(last.max()) if last.size else None,
             "v0_spread_ms_max": float(spread.max()) if spread.size else None,
+            "decision_to_last_v0_ms_max": float(after.max()) if after.size else None,
+            "steady_trials": int(steady.size), "steady_last_v0_ms_max": float(steady.max()) if steady.size else None,
+            # trials in which the stream thread itself was held up (a cycle > 2 periods): the machine
+            "stream_stalls": sum(1 for r in valid if (r.get("stream_max_period_ms") or 0) > STEADY_MS),
             "within_target": bool(last.size and last.max() <= TARGET_MS),
         }
     load = os.getloadavg()
@@ -199,13 +209,15 @@ def exchange_latency(seconds: float = 6.0, *, char_delay: bool = True) -> dict:
 
 
 def format_table(res: dict) -> str:
-    rows = ["| fault | stop kind | trials (discarded) | detection median / max [ms] | fault -> last-axis V0 median / max [ms] "
-            "| V0 spread over the axes, max [ms] | <= 40 ms |",
-            "| --- | --- | --- | --- | --- | --- | --- |"]
+    rows = ["| fault | stop kind | trials (discarded) | fault -> decision, median / max [ms] | decision -> last axis' V0, max [ms] "
+            "| V0 spread over the axes, max [ms] | **fault -> last-axis V0**, median / max [ms] "
+            "| max over the trials without a stream stall (n) [ms] | <= 40 ms |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for kind, s in res["summary"].items():
         f = lambda x: "-" if x is None else f"{x:.1f}"  # noqa: E731
         rows.append(f"| {kind} | `{s['stop']}` | {s['trials']} ({s['discarded']}) | {f(s['detect_ms_median'])} / {f(s['detect_ms_max'])} "
-                    f"| {f(s['last_v0_ms_median'])} / **{f(s['last_v0_ms_max'])}** | {f(s['v0_spread_ms_max'])} "
+                    f"| {f(s['decision_to_last_v0_ms_max'])} | {f(s['v0_spread_ms_max'])} "
+                    f"| {f(s['last_v0_ms_median'])} / **{f(s['last_v0_ms_max'])}** | {f(s['steady_last_v0_ms_max'])} ({s['steady_trials']}) "
                     f"| {'yes' if s['within_target'] else 'NO'} |")
     return "\n".join(rows)
 
