@@ -3,7 +3,7 @@ poses it sends.
 
 ``python -m app.skeleton.flood --seconds 3 --rate 10000`` starts a :class:`UdpSource` on
 127.0.0.1 (a free port), sends ``rate`` valid ``skel/1`` frames per second from one loopback
-sender for ``seconds`` (bounded: at most ``rate * seconds`` datagrams, never beyond loopback),
+sender (a separate process) for ``seconds`` (bounded: at most ``rate * seconds`` datagrams, never beyond loopback),
 and prints what was sent, received, delivered to the sink and dropped (by reason), plus the
 receiving thread's CPU time. :func:`run_flood` does the same for any sink -- e.g. an engine's
 ``push_frame`` -- and :func:`compare_overruns` measures an engine's loop overruns quiet vs
@@ -106,13 +106,55 @@ def _thread_cpu_s(thread: threading.Thread) -> float | None:
         return None
 
 
+def send_flood(port: int, *, seconds: float, rate_hz: float, sensor: str = "kinect_v1", out=None) -> dict:
+    """The sender: ``rate_hz`` valid frames per second (``t`` increasing) to 127.0.0.1:``port``
+    for ``seconds`` (at most ``rate_hz * seconds`` datagrams), paced in 1 ms chunks. Writes
+    ``start`` to ``out`` (a text stream) when it begins. Loopback only, by construction."""
+    if not (0 < seconds <= 60 and 0 < rate_hz <= 100_000):
+        raise ValueError("seconds in (0, 60], rate_hz in (0, 1e5]")
+    total = int(round(seconds * rate_hz))
+    template = frame_to_bytes(standing_frame(0.0, sensor))  # pre-serialised: the sender only sends
+    marker = b'"t":0.0'
+    assert marker in template
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+    dest = ("127.0.0.1", int(port))
+    sent = errors = 0
+    chunk = max(1, int(rate_hz / 1000))
+    if out is not None:
+        out.write("start\n")
+        out.flush()
+    t0 = time.monotonic()
+    try:
+        while sent < total:
+            delay = t0 + sent / rate_hz - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            for _ in range(min(chunk, total - sent)):
+                try:
+                    tx.sendto(template.replace(marker, b'"t":' + repr(1.0 + sent / rate_hz).encode(), 1), dest)
+                except OSError:
+                    errors += 1
+                sent += 1
+    finally:
+        tx.close()
+    return {"sent": sent - errors, "send_errors": errors, "seconds": round(time.monotonic() - t0, 3)}
+
+
 def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sensor: str = "kinect_v1",
-              source_kw: dict | None = None, settle_s: float = 0.3, rejects: RejectCounter | None = None) -> dict:
+              source_kw: dict | None = None, settle_s: float = 0.3, rejects: RejectCounter | None = None,
+              on_start=None, on_end=None) -> dict:
     """Flood a fresh loopback :class:`UdpSource` with ``rate_hz`` valid frames per second for
-    ``seconds`` and report sent / received / delivered / dropped-by-reason. ``sink``: any
-    ``sink(frame, received_s)`` (default: a counter); ``source_kw``: UdpSource options;
-    ``rejects``: the counter the source counts into (e.g. an engine's ``rejects``, so the
-    drops show in its state; default a fresh one -- the figures are the flood's own either way)."""
+    ``seconds`` and report sent / received / delivered / dropped-by-reason. The sender is a
+    separate process (``python -m app.skeleton.flood --send-to PORT``), as a real one would
+    be, so it takes no GIL from this one. ``sink``: any ``sink(frame, received_s)`` (default:
+    a counter); ``source_kw``: UdpSource options; ``rejects``: the counter the source counts
+    into (e.g. an engine's ``rejects``, so the drops show in its state; default a fresh one --
+    the figures are the flood's own either way); ``on_start`` / ``on_end``: called when the
+    sender begins / has finished (e.g. to sample an engine's loop counters)."""
+    import subprocess
+    import sys
+
     from app.skeleton.sources import UdpSource
 
     if not (0 < seconds <= 60 and 0 < rate_hz <= 100_000):
@@ -127,49 +169,39 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
     rc = rejects if rejects is not None else RejectCounter()
     before = rc.snapshot()
     src = UdpSource("127.0.0.1", 0, both, rc, **(source_kw or {})).start()
-    total = int(round(seconds * rate_hz))
-    # pre-serialised frames (t increasing), so the sender spends its time sending
-    template = frame_to_bytes(standing_frame(0.0, sensor))
-    marker = b'"t":0.0'
-    assert marker in template
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-    dest = ("127.0.0.1", src.port)
-    sent = send_errors = 0
-    cpu0 = _thread_cpu_s(src._thread)
-    t0 = time.monotonic()
-    chunk = max(1, int(rate_hz / 1000))  # send in 1 ms chunks
+    cmd = [sys.executable, "-m", "app.skeleton.flood", "--send-to", str(src.port), "--seconds", repr(float(seconds)),
+           "--rate", repr(float(rate_hz)), "--sensor", sensor]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
-        while sent < total:
-            due = t0 + sent / rate_hz
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            for _ in range(min(chunk, total - sent)):
-                data = template.replace(marker, b'"t":' + repr(1.0 + sent / rate_hz).encode(), 1)
-                try:
-                    tx.sendto(data, dest)
-                except OSError:
-                    send_errors += 1
-                sent += 1
+        line = proc.stdout.readline()  # "start"
+        if line.strip() != "start":
+            raise RuntimeError(f"the flood sender did not start: {line!r}")
+        cpu0, t0 = _thread_cpu_s(src._thread), time.monotonic()
+        if on_start is not None:
+            on_start()
+        out, _ = proc.communicate(timeout=seconds + 60)
         send_s = time.monotonic() - t0
+        if on_end is not None:
+            on_end()
+        sender = json.loads(out.strip().splitlines()[-1])
         time.sleep(settle_s)
+        cpu1, wall = _thread_cpu_s(src._thread), time.monotonic() - t0
     finally:
-        tx.close()
-        cpu1 = _thread_cpu_s(src._thread)
-        wall = time.monotonic() - t0
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
         src.stop()
     after = rc.snapshot()
     by_reason = {k: v - before.by_reason.get(k, 0) for k, v in after.by_reason.items() if v - before.by_reason.get(k, 0)}
     accepted, dropped = after.accepted - before.accepted, after.rejected - before.rejected
-    received = src.datagrams
+    received, sent = src.datagrams, sender["sent"]
     return {
         "seconds": round(send_s, 3),
         "rate_hz": rate_hz,
-        "sent": sent - send_errors,
-        "send_errors": send_errors,
+        "sent": sent,
+        "send_errors": sender["send_errors"],
         "received": received,
-        "lost_in_kernel": sent - send_errors - received,  # socket buffer overflow: never reached the source
+        "lost_in_kernel": sent - received,  # socket buffer overflow: never reached the source ...
         "kernel_drops_counted": src.kernel_drops,  # ... of which counted (read from /proc/net/udp)
         "delivered": counting.frames,
         "delivered_hz": round(counting.frames / max(send_s, 1e-9), 1),
@@ -179,7 +211,7 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
         "pending": src.intake.pending,
         # 0 by design (if nothing else counts into rejects): every datagram sent is accepted, dropped by
         # reason (kernel drops included), or still waiting in a slot
-        "unaccounted": sent - send_errors - accepted - dropped - src.intake.pending,
+        "unaccounted": sent - accepted - dropped - src.intake.pending,
         "receiver_cpu_s": None if cpu0 is None or cpu1 is None else round(cpu1 - cpu0, 3),
         "receiver_cpu_ratio": None if cpu0 is None or cpu1 is None else round((cpu1 - cpu0) / wall, 3),
         "max_rate_hz": src.intake.max_rate_hz,
@@ -189,8 +221,9 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
 def compare_overruns(engine, *, seconds: float = 5.0, rate_hz: float = 10_000.0, source_kw: dict | None = None) -> dict:
     """Loop overruns of a running ``engine`` (anything with ``push_frame(frame, source)`` and
     ``snapshot()["loop"]`` with cumulative ``ticks`` / ``overruns``) for ``seconds`` quiet,
-    then for ``seconds`` under a :func:`run_flood` into ``engine.push_frame``. Returns both
-    ratios, their difference in percentage points, and the flood report."""
+    then while a :func:`run_flood` of ``seconds`` feeds ``engine.push_frame``. Returns both
+    ratios, their difference in percentage points (the issue asks for <= 0.5), and the flood
+    report. Snapshots are ~30 Hz, so each window is known to ~1/30 s."""
 
     def loop_counts():
         loop = (engine.snapshot() or {}).get("loop", {})
@@ -204,14 +237,14 @@ def compare_overruns(engine, *, seconds: float = 5.0, rate_hz: float = 10_000.0,
     q0 = loop_counts()
     time.sleep(seconds)
     q1 = loop_counts()
+    marks: dict = {}
     flood = run_flood(lambda f, r: engine.push_frame(f, "flood"), seconds=seconds, rate_hz=rate_hz, source_kw=source_kw,
-                      rejects=getattr(engine, "rejects", None))
-    time.sleep(0.1)
-    q2 = loop_counts()
-    quiet, flooded = ratio(q0, q1), ratio(q1, q2)
+                      rejects=getattr(engine, "rejects", None), on_start=lambda: marks.setdefault("a", loop_counts()),
+                      on_end=lambda: marks.setdefault("b", loop_counts()))
+    quiet, flooded = ratio(q0, q1), ratio(marks["a"], marks["b"])
     return {"quiet_overrun_ratio": quiet, "flood_overrun_ratio": flooded,
-            "difference_pp": 100.0 * (flooded - quiet), "quiet_ticks": q1[0] - q0[0], "flood_ticks": q2[0] - q1[0],
-            "flood": flood}
+            "difference_pp": 100.0 * (flooded - quiet), "quiet_ticks": q1[0] - q0[0],
+            "flood_ticks": marks["b"][0] - marks["a"][0], "flood": flood}
 
 
 def main(argv=None) -> int:
@@ -221,7 +254,13 @@ def main(argv=None) -> int:
     p.add_argument("--sensor", default="kinect_v1", choices=list(SENSOR_MAPS))
     p.add_argument("--max-rate", type=float, default=None, help="the source's max_rate_hz (default: its default)")
     p.add_argument("--max-datagram-rate", type=float, default=None, help="the source's max_datagram_hz (0: no limit)")
+    p.add_argument("--send-to", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the sender process of run_flood
     args = p.parse_args(argv)
+    if args.send_to is not None:
+        import sys
+
+        print(json.dumps(send_flood(args.send_to, seconds=args.seconds, rate_hz=args.rate, sensor=args.sensor, out=sys.stdout)))
+        return 0
     kw = {}
     if args.max_rate is not None:
         kw["max_rate_hz"] = args.max_rate
