@@ -432,3 +432,34 @@ def test_datagram_budgets_per_sender_and_in_all():
     assert sum(shared.take(("10.0.0.1", p), 1, 0.0) for p in range(50)) == 34
     assert not shared.take("c", 1, 0.0) and shared.take("c", 1, 0.011)
     assert _Buckets(None, None).take("x", 10**6, 0.0)
+
+
+def test_osc_frames_of_one_body_are_latest_wins_at_the_max_rate():
+    from pythonosc.udp_client import SimpleUDPClient
+
+    from app.skeleton.joints import KINECT_V2_JOINTS
+
+    pose = standing_pose("kinect_v2", (2.0, 0.0, -1.0))
+    clock, sink, rc = Clock(), Sink(), RejectCounter()
+    src = OscSource("127.0.0.1", 0, sink, rc, clock=clock, timeout_s=0.25).start()
+
+    def body(bid, dx=0.0):
+        for i, name in enumerate(KINECT_V2_JOINTS):
+            c.send_message(f"/bodies/{bid}/joints/{name}", [*(pose[i] + [dx, 0, 0]).tolist(), "Tracked"])
+
+    try:
+        c = SimpleUDPClient("127.0.0.1", src.port)
+        body(1)
+        assert len(sink.take(1)) == 1  # the first frame: at once
+        body(1, 0.01)
+        body(1, 0.02)  # the clock does not move: these two wait, the second replaces the first
+        assert _until(lambda: rc.count("superseded") == 1)
+        body(2)  # another body set: its own slot, delivered at once
+        got = sink.take(1)
+        assert [b.id for b in got[0].bodies] == [2] and src.intake.pending == 1
+        clock.t += 1.0 / 120.0
+        got = sink.take(1)
+        assert got[0].bodies[0].id == 1 and got[0].bodies[0].joints[0, 0] == pytest.approx(pose[0, 0] + 0.02)
+        assert rc.accepted == 3 and rc.total == 1
+    finally:
+        src.stop()

@@ -665,20 +665,24 @@ class OscSource(_Delivering):
 
     Bounded intake (module docstring): ``allow`` (sender IPs, others ``not_allowed``),
     ``max_datagram_hz`` per sender (``rate``), and assembled frames go through latest-wins
-    slots keyed by (sensor, body ids), delivered at most ``max_rate_hz`` per key."""
+    slots keyed by (sensor, body ids), delivered at most ``max_rate_hz`` per key on ``clock``
+    (the receiver's clock for ``received_s`` and the rate limit; the assembly timeouts use
+    :func:`time.monotonic`)."""
 
     kind = "osc"
 
     def __init__(self, host: str, port: int, sink, rejects: RejectCounter | None = None, sensor: str = "kinect_v2",
                  *, timeout_s: float = 0.04, units: str = "m", poll_s: float = 0.01, group_s: float = 0.0,
                  allow=None, max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
-                 max_datagram_hz: float | None = DEFAULT_OSC_DATAGRAM_HZ, max_total_hz: float | None = DEFAULT_OSC_TOTAL_HZ):
+                 max_datagram_hz: float | None = DEFAULT_OSC_DATAGRAM_HZ, max_total_hz: float | None = DEFAULT_OSC_TOTAL_HZ,
+                 clock=time.monotonic):
         from pythonosc.dispatcher import Dispatcher
 
         super().__init__(sink, rejects)
         self.allow = _allow_list(allow)
         self._buckets = _Buckets(max_datagram_hz, max_total_hz)
         self.intake = Intake(self._deliver, self.rejects, max_rate_hz=max_rate_hz)
+        self._clock = clock
         if sensor not in SENSOR_MAPS:
             raise ParamError("sensor", f"unknown sensor {sensor!r}; choose one of {', '.join(SENSOR_MAPS)}")
         if units not in UNITS:
@@ -817,7 +821,7 @@ class OscSource(_Delivering):
                 self._complete(bid)
             if self._ready and now - self._ready_s >= self.group_s:
                 self._emit_ready()
-            self.intake.deliver_due(time.monotonic())
+            self.intake.deliver_due(self._clock())
         except Exception as exc:  # noqa: BLE001
             log.exception("osc source: flush failed")
             self._reject("internal", f"unexpected {type(exc).__name__} while flushing: {exc}")
@@ -852,7 +856,7 @@ class OscSource(_Delivering):
         except FrameError as exc:
             self._reject(exc)
             return
-        now = time.monotonic()
+        now = self._clock()
         if self.intake.offer((self.sensor, tuple(sorted(bodies))), frame.t_s, frame, now):
             self.intake.deliver_due(now)
 
@@ -1064,7 +1068,8 @@ def _spec_error(spec, why: str) -> ParamError:
 _KW = {
     "file": ("realtime", "loop", "speed"),
     "udp": ("poll_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz", "clock"),
-    "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz"),
+    "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz",
+            "clock"),
     "sim": (),
 }
 _QUERY = {"udp": ("allow",), "osc": ("allow",)}  # options that may be given in the spec: udp:H:P?allow=IP,IP
@@ -1098,7 +1103,7 @@ def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
     ``sim:NAME`` -> None (the engine drives simulated scenarios; NAME is checked). ``kw`` go to
     the source (file: realtime, loop, speed; udp: poll_s, allow, max_rate_hz, max_datagram_hz,
     max_total_hz, clock; osc: sensor, timeout_s, units, poll_s, group_s, allow, max_rate_hz,
-    max_datagram_hz, max_total_hz). udp and osc take ``?allow=IP,IP/NN,...`` in the spec:
+    max_datagram_hz, max_total_hz, clock). udp and osc take ``?allow=IP,IP/NN,...`` in the spec:
     datagrams from any other sender are dropped (``not_allowed``). Raises ParamError naming the valid forms."""
     if not isinstance(spec, str) or ":" not in spec:
         raise _spec_error(spec, "missing KIND:")
