@@ -36,8 +36,10 @@ and are not used). A crouching or sitting person keeps their bone lengths, so th
 like a standing one; a person seen only from the waist up (or only one arm: upper arm +
 forearm) is judged from what is visible; fewer than two such bones tracked: not judged. A frame
 is refused if any of its bodies is implausible (the whole frame: a units mix-up affects every
-body). Kinect joint centres carry a few cm of error, so an adult's estimate scatters by ~10-20 %
--- far inside the 5x margin between the bounds and a real person.
+body). Kinect joint centres carry a few cm of error (and its hip joints sit a little above the
+anatomical ones, lengthening the thighs), so an adult's estimate scatters by ~10-20 %: inside
+the bounds' margins (a 1.75 m adult is 3.5x the lower bound, a 2.1 m one still ~15 % under the
+upper) while a units mix-up is off by 1000x.
 
 Not checked here (stateful, per sender): the ordering of ``t`` -- the sources refuse a ``t``
 that is not newer than the last one accepted from the same sender and sensor
