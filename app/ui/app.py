@@ -138,16 +138,22 @@ class UiServer:
         self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else None
         policy = OriginPolicy(host, allow_origins, allow_hosts)  # raises on a malformed --allow-host
         guard.check_installed()  # Origin/Host in front of viser's websocket, or no UI at all
+        if lock_changes is None:
+            lock_changes = not is_loopback(host)
+        self.gate = Gate(self.token, lock_changes)
+        self._refused_at: dict[int, float] = {}
+        self._open_to_all: set[str] = set()  # shared widgets every browser may use (STOP)
         self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
         self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
         guard.register_policy(self.port, policy)
+        # before any widget exists: a browser that connects while the page is being built is gated too
+        guard.install_message_filter(self.server, self.gate.may_change, allowed_uuids=lambda: self._open_to_all,
+                                     on_refused=self._refused)
         try:
             guard.self_test(host, self.port)
         except Exception:
             self.server.stop()
             raise
-        if lock_changes is None:
-            lock_changes = not is_loopback(host)
         self.host = host
         self.url = f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
         self.robot = RobotModel()
@@ -158,8 +164,6 @@ class UiServer:
         self.errors: list[str] = []  # frame errors (kept, not raised: the UI must not die)
         self.worker = CommandWorker(self._on_result)
         self.monitor = DriveMonitor(drives)
-        self.gate = Gate(self.token, lock_changes)
-        self._refused_at: dict[int, float] = {}
         server = self.server
         gui = server.gui
         setup_theme(server)
@@ -192,8 +196,7 @@ class UiServer:
             plots.set_width(380)
             self.plots_panel = plots
         self.stop_button.on_click(lambda event: self.drive_panel.stop(event.client))
-        stop_uuid = {self.stop_button._impl.uuid}
-        guard.install_message_filter(server, self.gate.may_change, allowed_uuids=lambda: stop_uuid, on_refused=self._refused)
+        self._open_to_all.add(self.stop_button._impl.uuid)
         if self.gate.active:
             server.on_client_connect(self._add_unlock)
         server.on_client_disconnect(self._forget)
