@@ -149,6 +149,7 @@ def test_clipped_steps_count_only_real_cuts(rig, late_ms, clipped):
     assert wait_for(lambda: abs(s.status()["joints"][1]["commanded_rad"] - 0.8) < 1e-9, 5.0), s.status()["last_stop"]
     st = s.status()
     assert (st["clipped_steps"] > 0) == clipped, st["clipped_steps"]
+    assert s.clipped_steps == st["clipped_steps"]
     assert st["joints"][1]["clipped_steps"] == st["clipped_steps"] and st["joints"][0]["clipped_steps"] == 0
     assert st["position_clipped_steps"] == 0
 

@@ -192,6 +192,12 @@ class DriveStreamer:
     def armed(self) -> bool:
         return self._state == "armed"
 
+    @property
+    def clipped_steps(self) -> int:
+        """Cycles since the last arm() in which a joint's step had to be cut to its speed limit
+        (also ``status()["clipped_steps"]``; 0 when the engine stays inside the limits)."""
+        return self._clipped_steps
+
     def arm(self) -> dict:
         """Check every drive, sync the simulated arm to the measured one, load the limits,
         enable, stream. Raises :class:`DriveArmError` (a RiskspaceError) when refused."""
