@@ -140,3 +140,31 @@ def test_step_is_bounded():
     with pytest.raises(ParamError):
         eng.run_action("step", 10_001)
     assert eng.run_action("step", 10)["tick"] == 10
+
+
+def test_accepted_counts_frames_of_a_live_source_with_the_loop_in_its_own_process():
+    """Issue 9: `rejected.accepted` stayed 0 while frames arrived (the sources count in the server
+    process, the snapshot came from the loop process's counter)."""
+    import socket
+    import time
+
+    from app.runtime.process import EngineProcess
+    from app.skeleton.flood import frame_to_bytes, standing_frame
+    from app.skeleton.sources import make_source
+
+    eng = EngineProcess(EngineConfig(rate_hz=200, realtime=True, scenario=None, source="udp"))
+    src = make_source("udp:127.0.0.1:0", lambda f, r: eng.push_frame(f, "udp"), eng.rejects)
+    src.start()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for k in range(10):
+            tx.sendto(frame_to_bytes(standing_frame(1.0 + k)), ("127.0.0.1", src.port))
+            time.sleep(0.02)  # one frame per delivery slot: none superseded
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and eng.snapshot()["skeleton"]["rejected"].get("accepted", 0) < 10:
+            time.sleep(0.05)
+        assert eng.snapshot()["skeleton"]["rejected"]["accepted"] == 10
+    finally:
+        tx.close()
+        src.stop()
+        eng.stop()

@@ -21,7 +21,7 @@ import threading
 import time
 
 from app.errors import RiskspaceError
-from app.skeleton.format import RejectCounter
+from app.skeleton.format import RejectCounter, merge_reject_json
 
 _SNAPSHOT_PERIOD_S = 1.0 / 30.0
 
@@ -184,15 +184,9 @@ class EngineProcess:
         if not snap:
             return snap
         sk = dict(snap.get("skeleton", {}))
-        local = self.rejects.snapshot().to_json()
-        child = sk.get("rejected", {})
-        by_reason = dict(child.get("by_reason", {}))
-        for k, v in local["by_reason"].items():
-            by_reason[k] = by_reason.get(k, 0) + v
-        if self.dropped_frames:
-            by_reason["queue_full"] = by_reason.get("queue_full", 0) + self.dropped_frames
-        sk["rejected"] = {**child, "rejected": child.get("rejected", 0) + local["rejected"] + self.dropped_frames,
-                          "by_reason": by_reason, "last_message": local["last_message"] or child.get("last_message")}
+        # the sources count in this process, the loop's human model in its own: one tally of both
+        queue_full = {"rejected": self.dropped_frames, "by_reason": {"queue_full": self.dropped_frames}} if self.dropped_frames else {}
+        sk["rejected"] = merge_reject_json(sk.get("rejected", {}), self.rejects.snapshot().to_json(), queue_full)
         return {**snap, "skeleton": sk, "loop": {**snap.get("loop", {}), "process": "own process", "priority": self.priority}}
 
     def robot_state(self) -> dict:

@@ -60,7 +60,8 @@ def _limits(js: dict | None):
 def apply_event(eng: Engine, topic: str, m: dict, overrides: dict) -> None:
     """Apply one recorded input (frame, parameter change or command) at the current tick."""
     if topic == "/skeleton":
-        eng.apply_recorded_frame(parse_frame(m["frame"]), m.get("source", "replay"))
+        # as recorded: the live intake already judged it (no second body-size verdict on replay)
+        eng.apply_recorded_frame(parse_frame(m["frame"], check_size=False), m.get("source", "replay"))
     elif topic == "/params":
         changes = {k: v for k, v in m["changes"].items() if k not in overrides}
         if changes:
