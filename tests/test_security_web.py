@@ -191,6 +191,8 @@ def test_locked_browser_changes_are_never_stored_or_broadcast(ui):
         async with Browser(server.port, origin) as attacker, Browser(server.port, origin) as operator:
             await attacker.until(lambda m: m.get("type") == "GuiSliderMessage" and m.get("uuid") == uuid)
             await operator.until(lambda m: m.get("type") == "GuiSliderMessage" and m.get("uuid") == uuid)
+            # shown read-only to a locked browser (only to it: the stored props are unchanged)
+            await attacker.until(lambda m: _updates(uuid)(m) and m["updates"].get("disabled") is True)
             mark = len(attacker.seen)
             await attacker.send(vm.GuiUpdateMessage(uuid, {"value": 0.9}))
             back = await attacker.until(_updates(uuid), since=mark)  # only to that browser: the stored value

@@ -288,21 +288,27 @@ def test_scene_renders(live):
 
 
 def test_locked_until_the_token_is_typed(live):
-    """Bound beyond loopback (a token), a browser's changes need the token, as the API's do."""
+    """Bound beyond loopback, a browser's changes need the token, as the API's do: until it is
+    typed, that browser's controls are read-only (STOP stays open). The server drops whatever a
+    locked browser sends anyway: tests/test_security_web.py sends it over a raw websocket."""
     page, ui, eng = live["page"], live["ui"], live["engine"]
     page.get_by_text("Locked — type the token").wait_for(timeout=15_000)
     _tab(page, "Tune")
-    before = eng.params["dbar_C_m"]
     thumb = page.locator(f'[id="{ui.element_id(ui.tuning.controls["dbar_C_m"])}"] [role=slider]')
-    thumb.focus()
-    page.keyboard.press("ArrowRight")
-    page.get_by_text("type the token in the Unlock box").first.wait_for(timeout=15_000)
-    assert eng.params["dbar_C_m"] == before
-    assert _wait(lambda: thumb.get_attribute("aria-valuenow") == f"{before:g}")  # the slider went back
+    exact = page.locator(f'[id="{ui.element_id(ui.tuning.controls["sigma_thre:exact"])}"]')
+    assert _wait(lambda: thumb.get_attribute("aria-disabled") == "true")
+    assert exact.is_disabled() and page.get_by_role("button", name="paper defaults").is_disabled()
+    assert page.get_by_role("button", name="STOP").is_enabled()
     box = page.locator(f"xpath=//label[@for='{ui.element_id(ui.unlock_elements['token'])}']/../../following-sibling::div//input")
+    box.fill("wrong", force=True)
+    page.get_by_role("button", name="unlock").dispatch_event("click")
+    page.get_by_text("this browser stays read-only").first.wait_for(timeout=15_000)
+    assert thumb.get_attribute("aria-disabled") == "true"
     box.fill(TOKEN, force=True)
     page.get_by_role("button", name="unlock").dispatch_event("click")
     page.get_by_text("Locked — type the token").wait_for(state="detached", timeout=15_000)
+    assert _wait(lambda: thumb.get_attribute("aria-disabled") != "true")
+    assert _wait(lambda: exact.is_enabled())
 
 
 def test_slider_in_page_sets_engine_param(live):

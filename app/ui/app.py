@@ -143,6 +143,8 @@ class UiServer:
         self.gate = Gate(self.token, lock_changes)
         self._refused_at: dict[int, float] = {}
         self._open_to_all: set[str] = set()  # shared widgets every browser may use (STOP)
+        self._read_only_sends: dict[int, tuple[object, int]] = {}  # locked browsers: (client, sends left)
+        self._read_only_lock = threading.Lock()
         self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
         self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
         guard.register_policy(self.port, policy)
@@ -311,10 +313,17 @@ class UiServer:
                                                 "(RISKSPACE_TOKEN); STOP works without it")
             go = gui.add_button("unlock", icon=viser.Icon.LOCK_OPEN)
         self.unlock_elements = {"folder": folder, "token": box, "button": go}  # the newest browser's (tests)
+        # its controls shown disabled: sent now and again over the next second (this per-browser
+        # message may reach the page before the shared widgets do; those it would miss)
+        guard.show_read_only(self.server, client, True, self._open_to_all)
+        self._read_only_sends[client.client_id] = (client, 10)
 
         @go.on_click
         def _(event):
             if self.gate.unlock(client.client_id, box.value):
+                with self._read_only_lock:
+                    self._read_only_sends.pop(client.client_id, None)
+                    guard.show_read_only(self.server, client, False, self._open_to_all)
                 folder.remove()
                 self._notify(client, "Unlocked", "changes from this browser are applied", "green")
             else:
@@ -336,6 +345,7 @@ class UiServer:
     def _forget(self, client):
         self.gate.forget(client.client_id)
         self._refused_at.pop(client.client_id, None)
+        self._read_only_sends.pop(client.client_id, None)
         self.drive_panel.forget(client.client_id)
 
     def _offer_token(self, client) -> str:
@@ -426,6 +436,13 @@ class UiServer:
                 self.plots.update(self.history.window())
                 self.tuning.poll(dict(self.engine.params))
                 self._sync_run(snap)
+                with self._read_only_lock:
+                    for cid, (client, left) in list(self._read_only_sends.items()):
+                        if self.gate.may_change(cid) or left <= 0:
+                            self._read_only_sends.pop(cid, None)
+                            continue
+                        guard.show_read_only(self.server, client, True, self._open_to_all)
+                        self._read_only_sends[cid] = (client, left - 1)
             if k % 15 == 0:
                 self.drive_panel.poll()
 

@@ -174,6 +174,21 @@ def _restore(server, client_id, uuid, handle) -> None:
         pass
 
 
+def show_read_only(server, client, read_only: bool, skip=()) -> int:
+    """Show (to ``client`` only) every shared input except ``skip`` as disabled, or enabled again.
+    Cosmetic: the filter above is what enforces it. Returns how many were sent."""
+    n = 0
+    for uuid, handle in list(server.gui._gui_input_handle_from_uuid.items()):
+        if uuid in skip or handle._impl.removed or getattr(handle._impl.props, "disabled", False):
+            continue
+        try:
+            client._websock_connection.queue_message(vm.GuiUpdateMessage(uuid, {"disabled": bool(read_only)}))
+            n += 1
+        except Exception:  # noqa: BLE001 - the browser has gone
+            return n
+    return n
+
+
 def peer(server, client_id) -> dict:
     """What the handshake said about a browser: its address, Origin and Host (empty when gone)."""
     conn = server._websock_server._live_connections.get(client_id)
