@@ -128,9 +128,9 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         except Exception:  # noqa: BLE001 - a dead port: the interlocks disarm
             return False
 
-    def refuse_if_armed(what: str):
+    def refuse_if_armed(what: str, field: str):
         if armed():
-            raise ApiError(409, f"{what}: {DISARM_FIRST} (it would move the real arm)", "action")
+            raise ApiError(409, f"{what}: {DISARM_FIRST} (it would move the real arm)", field)
 
     def call(fn, *a, **kw):
         try:
@@ -165,7 +165,7 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         current = dict(engine.params)
         moving = [k for k in ARMED_PARAMS if k in body and body[k] != current.get(k)]
         if moving:
-            refuse_if_armed(", ".join(moving))
+            refuse_if_armed(", ".join(moving), moving[0])
         values = call(engine.set_params, body)
         return {"values": values}
 
@@ -177,13 +177,13 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
 
     @app.post("/api/scenario", dependencies=[Depends(auth)])
     def scenario(body: ScenarioBody):
-        refuse_if_armed(f"scenario {body.name}")
+        refuse_if_armed(f"scenario {body.name}", "name")
         return call(engine.load_scenario, body.name)
 
     @app.post("/api/run", dependencies=[Depends(auth)])
     def run(body: RunBody):
         if body.action in ("reset", "step"):
-            refuse_if_armed(body.action)
+            refuse_if_armed(body.action, "action")
         return call(engine.run_action, body.action, body.steps)
 
     @app.post("/api/skeleton", dependencies=[Depends(auth)], openapi_extra=SKELETON_BODY)
