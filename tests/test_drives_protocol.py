@@ -272,6 +272,6 @@ def test_a_host_stall_during_a_write_that_went_through_is_not_a_timeout(emu, mon
 
     monkeypatch.setattr(serial.serialutil.Timeout, "TIME", staticmethod(monotonic))
     with pytest.raises(serial.serialutil.SerialTimeoutException):
-        d.line.port.write(b"GN\r")  # pyserial itself: a timeout although the bytes went out
-    d.line.drain()
+        d.line.port.write(b"GN\r")  # pyserial itself: a timeout although the bytes went out ...
+    assert d.line.read_line(time.monotonic() + 2.0, "GN") == "0"  # ... and the drive got them
     assert d.enable() == "OK" and d.position() == 1234  # through the line: written, confirmed
