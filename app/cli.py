@@ -70,7 +70,7 @@ def _engine_from_args(args, realtime: bool, process: bool = False):
 
 
 def _attach_source(engine, spec: str):
-    from app.skeleton.sources import make_source
+    from app.inputs import make_source
 
     kw = {"group_s": 0.008} if spec.startswith("osc:") else {}  # one frame per sensor burst: several people at once
     src = make_source(spec, lambda frame, received_s: engine.push_frame(frame, spec), engine.rejects, **kw)

@@ -150,7 +150,7 @@ def test_accepted_counts_frames_of_a_live_source_with_the_loop_in_its_own_proces
 
     from app.runtime.process import EngineProcess
     from app.skeleton.flood import frame_to_bytes, standing_frame
-    from app.skeleton.sources import make_source
+    from app.inputs import make_source
 
     eng = EngineProcess(EngineConfig(rate_hz=200, realtime=True, scenario=None, source="udp"))
     src = make_source("udp:127.0.0.1:0", lambda f, r: eng.push_frame(f, "udp"), eng.rejects)

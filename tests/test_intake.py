@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from app.errors import ParamError
+from app.inputs import make_source
 from app.skeleton.flood import run_flood, standing_frame, standing_pose
 from app.skeleton.format import (
     FrameError,
@@ -23,7 +24,7 @@ from app.skeleton.format import (
 )
 from app.skeleton.frame import Body, SkeletonFrame
 from app.skeleton.joints import SENSOR_MAPS
-from app.skeleton.sources import AllowList, ApiSource, FileSource, Intake, OscSource, UdpSource, make_source
+from app.skeleton.sources import AllowList, ApiSource, FileSource, Intake, OscSource, UdpSource
 
 WAIT_S = 3.0
 

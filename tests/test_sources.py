@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 
 from app.errors import ParamError
+from app.inputs import make_source
 from app.skeleton.flood import standing_pose
 from app.skeleton.format import FrameError, RejectCounter, frame_to_bytes, parse_frame
 from app.skeleton.frame import Body, SkeletonFrame
 from app.skeleton.joints import KINECT_V2_JOINTS
-from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource, make_source
+from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource
 
 WAIT_S = 3.0
 

@@ -27,9 +27,9 @@ is logged and counted in the source's ``sink_errors``, and the loop goes on.
 * :class:`FileSource` -- an NDJSON file of ``skel/1`` frames replayed at the pace of their
   ``t`` stamps (or as fast as possible), optionally looped.
 * :class:`ApiSource` -- ``push(body)`` for ``POST /api/skeleton``.
-* :func:`make_source` -- the CLI specs ``file:PATH``, ``udp:HOST:PORT[?allow=IP,...]``,
-  ``osc:HOST:PORT[?allow=IP,...]``, ``sim:NAME`` (None: the engine drives simulated scenarios
-  itself).
+
+The CLI's source specs (``file:PATH``, ``udp:HOST:PORT[?allow=IP,...]``, ...) are turned into
+these sources by :func:`app.inputs.make_source`, above this package.
 
 Bounded intake (the network sources, :class:`UdpSource` and :class:`OscSource`): a sender can
 flood the port, but the sink never sees more than ``max_rate_hz`` frames per second per
@@ -73,7 +73,6 @@ import selectors
 import socket
 import threading
 import time
-import urllib.parse
 from pathlib import Path
 
 import numpy as np
@@ -94,7 +93,6 @@ log = logging.getLogger(__name__)
 
 UDP_BUFFER_BYTES = 65535 + 1  # one more than any UDP payload: a full buffer means "too big"
 OSC_STATES = {"Tracked": TRACKED, "Inferred": INFERRED, "NotTracked": NOT_TRACKED}
-SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT[?allow=IP,...]", "osc:HOST:PORT[?allow=IP,...]", "sim:NAME")
 
 DEFAULT_MAX_RATE_HZ = 120.0  # frames per second per stream handed to the sink (Kinect: 30)
 DEFAULT_UDP_DATAGRAM_HZ = 300.0  # skel/1 datagrams per second per sender before decoding (10x a Kinect)
@@ -1042,97 +1040,5 @@ class ApiSource(_Delivering):
         return frame
 
 
-# ------------------------------------------------------------------------------ factory
-def _host_port(kind: str, rest: str, spec: str) -> tuple[str, int]:
-    """``HOST:PORT`` (``[v6addr]:PORT`` for IPv6) -> (host, port)."""
-    if rest.startswith("["):
-        end = rest.find("]")
-        if end < 0 or rest[end + 1:end + 2] != ":":
-            raise _spec_error(spec, f"{kind}: expected [IPV6]:PORT")
-        host, port_s = rest[1:end], rest[end + 2:]
-    else:
-        host, sep, port_s = rest.rpartition(":")
-        if not sep or ":" in host:
-            raise _spec_error(spec, f"{kind}: expected HOST:PORT (IPv6 as [ADDR]:PORT)")
-    if not host:
-        raise _spec_error(spec, f"{kind}: empty host")
-    if not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
-        raise _spec_error(spec, f"{kind}: port {port_s!r} is not an integer in [0, 65535]")
-    return host, int(port_s)
-
-
-def _spec_error(spec, why: str) -> ParamError:
-    return ParamError("source", f"{why} in {str(spec)[:200]!r}; valid forms: {', '.join(SPEC_FORMS)}")
-
-
-_KW = {
-    "file": ("realtime", "loop", "speed"),
-    "udp": ("poll_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz", "clock"),
-    "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz",
-            "clock"),
-    "sim": (),
-}
-_QUERY = {"udp": ("allow",), "osc": ("allow",)}  # options that may be given in the spec: udp:H:P?allow=IP,IP
-
-
-def _spec_query(kind: str, rest: str, spec: str) -> tuple[str, dict]:
-    """Split ``HOST:PORT?allow=IP,IP`` into the address part and its options."""
-    addr, sep, query = rest.partition("?")
-    if not sep:
-        return rest, {}
-    if kind not in _QUERY:
-        raise _spec_error(spec, f"{kind}: takes no ?options")
-    out: dict = {}
-    for part in query.split("&"):
-        name, eq, value = part.partition("=")
-        name = name.strip()
-        if name not in _QUERY[kind] or not eq:
-            raise _spec_error(spec, f"{kind}: unknown option {name[:20]!r} (valid: {', '.join(_QUERY[kind])}=VALUE)")
-        if name in out:
-            raise _spec_error(spec, f"{kind}: option {name!r} given twice")
-        items = [urllib.parse.unquote(v).strip() for v in value.split(",")]
-        if not any(items):
-            raise _spec_error(spec, f"{kind}: {name}= needs at least one IP address")
-        out[name] = AllowList([i for i in items if i])
-    return addr, out
-
-
-def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
-    """A source (not started) for a CLI spec: ``file:PATH.ndjson`` -> :class:`FileSource`,
-    ``udp:HOST:PORT`` -> :class:`UdpSource`, ``osc:HOST:PORT`` -> :class:`OscSource`,
-    ``sim:NAME`` -> None (the engine drives simulated scenarios; NAME is checked). ``kw`` go to
-    the source (file: realtime, loop, speed; udp: poll_s, allow, max_rate_hz, max_datagram_hz,
-    max_total_hz, clock; osc: sensor, timeout_s, units, poll_s, group_s, allow, max_rate_hz,
-    max_datagram_hz, max_total_hz, clock). udp and osc take ``?allow=IP,IP/NN,...`` in the spec:
-    datagrams from any other sender are dropped (``not_allowed``). Raises ParamError naming the valid forms."""
-    if not isinstance(spec, str) or ":" not in spec:
-        raise _spec_error(spec, "missing KIND:")
-    kind, _, rest = spec.partition(":")
-    if kind not in _KW:
-        raise _spec_error(spec, f"unknown source kind {kind[:20]!r}")
-    bad = sorted(set(kw) - set(_KW[kind]))
-    if bad:
-        raise ParamError("source", f"{kind} sources take no option {', '.join(bad)}; valid: {', '.join(_KW[kind]) or 'none'}")
-    if kind == "sim":
-        from app.sim.scenarios import SCENARIOS
-
-        if rest not in SCENARIOS:
-            raise _spec_error(spec, f"sim: unknown scenario {rest[:40]!r} (scenarios: {', '.join(SCENARIOS)})")
-        return None
-    if kind == "file":
-        if not rest:
-            raise _spec_error(spec, "file: empty path")
-        return FileSource(rest, sink, rejects, **kw)
-    rest, query = _spec_query(kind, rest, spec)
-    for k in query:
-        if k in kw:
-            raise ParamError("source", f"{k} given both in the spec and as an option")
-    kw = {**kw, **query}
-    host, port = _host_port(kind, rest, spec)
-    if kind == "udp":
-        return UdpSource(host, port, sink, rejects, **kw)
-    return OscSource(host, port, sink, rejects, **kw)
-
-
-__all__ = ["UdpSource", "OscSource", "FileSource", "ApiSource", "make_source", "SPEC_FORMS", "OSC_STATES",
-           "UDP_BUFFER_BYTES", "Intake", "AllowList", "DEFAULT_MAX_RATE_HZ"]
+__all__ = ["UdpSource", "OscSource", "FileSource", "ApiSource", "OSC_STATES", "UDP_BUFFER_BYTES", "Intake", "AllowList",
+           "DEFAULT_MAX_RATE_HZ"]
