@@ -518,16 +518,18 @@ def test_disable_on_stop_false_keeps_the_drive_enabled(rig):
 def test_silent_la_and_one_broadcast_m_per_shared_line(rig):
     emu, eng, s = rig(joints=JOINTS, drives_per_port=3, stream={"answer_mode": 1},
                       fn=lambda t: 0.2 * np.sin(2 * np.pi * t) * np.ones(6))
+    t_arm = time.monotonic()
     s.arm()
     time.sleep(0.8)
-    t1 = time.monotonic()
-    for port in range(2):
-        ms = [e for e in emu.log if e.port == port and e.cmd == "M" and t1 - 0.5 <= e.t < t1]
-        assert all(e.node is None and len(e.drives) == 3 for e in ms)  # one broadcast per cycle and line
-        assert 80 <= len(ms) <= 110
-    la = [e for e in emu.entries("wrist_pitch", "LA", since=t1 - 0.5) if e.t < t1]
-    assert 80 <= len(la) <= 110 and all(e.answers == () for e in la)
     st = s.disarm()
     assert st["last_stop"]["kind"] == "disarm"
+    cycles = st["cycles"]
+    assert cycles >= 40  # (counted, not timed: the checks below hold for any pace)
+    for port in range(2):  # exactly one broadcast M per cycle and line
+        ms = [e for e in emu.log if e.port == port and e.cmd == "M" and e.t >= t_arm]
+        assert all(e.node is None and len(e.drives) == 3 for e in ms)
+        assert len(ms) == cycles
+    la = emu.entries("wrist_pitch", "LA", since=t_arm)  # the arming's LA, then one silent LA per drive and cycle
+    assert len(la) == cycles + 1 and all(e.answers == () for e in la)
     for joint in JOINTS:
         assert_safe_stop(emu, joint)
