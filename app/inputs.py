@@ -21,7 +21,7 @@ from app.skeleton.sources import AllowList, FileSource, OscSource, UdpSource
 SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT[?allow=IP,...]", "osc:HOST:PORT[?allow=IP,...]", "sim:NAME")
 
 _KW = {  # the keyword options each kind of source takes
-    "file": ("realtime", "loop", "speed"),
+    "file": ("realtime", "loop", "speed", "clock", "sleep"),
     "udp": ("poll_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz", "clock"),
     "osc": ("sensor", "timeout_s", "units", "poll_s", "group_s", "allow", "max_rate_hz", "max_datagram_hz", "max_total_hz",
             "clock"),
@@ -34,7 +34,7 @@ def make_source(spec: str, sink, rejects: RejectCounter | None = None, **kw):
     """A source (not started) for a CLI spec: ``file:PATH.ndjson`` -> :class:`FileSource`,
     ``udp:HOST:PORT`` -> :class:`UdpSource`, ``osc:HOST:PORT`` -> :class:`OscSource`,
     ``sim:NAME`` -> None (the engine drives simulated scenarios; NAME is checked). ``kw`` go to
-    the source (file: realtime, loop, speed; udp: poll_s, allow, max_rate_hz,
+    the source (file: realtime, loop, speed, clock, sleep; udp: poll_s, allow, max_rate_hz,
     max_datagram_hz, max_total_hz, clock; osc: sensor, timeout_s, units, poll_s, group_s, allow,
     max_rate_hz, max_datagram_hz, max_total_hz, clock). udp and osc take ``?allow=IP,IP/NN,...``
     in the spec: datagrams from any other sender are dropped (``not_allowed``). Raises

@@ -323,16 +323,75 @@ def test_file_source_oversized_line_and_missing_file(tmp_path):
         FileSource(p, sink, rc, speed=0.0)
 
 
+class ManualClock:
+    """A clock that moves only when the source sleeps on it."""
+
+    def __init__(self, t=100.0):
+        self.t = t
+        self.slept: list[float] = []
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.t += s
+
+
+class ReceivedAt(Collector):
+    def __init__(self):
+        super().__init__()
+        self.received: list[float] = []
+
+    def __call__(self, frame, received_s):
+        self.received.append(received_s)
+        super().__call__(frame, received_s)
+
+
 def test_file_source_realtime_pacing(tmp_path):
+    """Frame k goes out (t_k - t_0) / speed after the first, on the injected clock; received_s is read on it."""
     p = _write(tmp_path / "paced.ndjson", [frame_to_bytes(_frame(t=10.0 + 0.1 * k)).decode() for k in range(4)])
-    for speed, expected_s in ((1.0, 0.3), (3.0, 0.1)):
-        sink = Collector()
-        t0 = time.monotonic()
-        src = FileSource(p, sink, RejectCounter(), realtime=True, speed=speed).start()
+    for speed in (1.0, 3.0):
+        sink, clock = ReceivedAt(), ManualClock()
+        src = FileSource(p, sink, RejectCounter(), realtime=True, speed=speed, clock=clock, sleep=clock.sleep).start()
         assert src.wait(WAIT_S)
-        elapsed = time.monotonic() - t0
-        assert expected_s * 0.9 <= elapsed <= expected_s + 0.25, (speed, elapsed)
         assert len(sink.take(4)) == 4
+        np.testing.assert_allclose(clock.slept, [0.1 / speed] * 3, rtol=1e-9)
+        np.testing.assert_allclose(sink.received, [100.0 + 0.1 * k / speed for k in range(4)], rtol=1e-12)
+        assert src.stats()["last_received_s"] == sink.received[-1]
+
+
+def test_file_source_stop_interrupts_a_long_pause(tmp_path):
+    p = _write(tmp_path / "slow.ndjson", [frame_to_bytes(_frame(t=t)).decode() for t in (1.0, 61.0)])
+    sink = Collector()
+    src = FileSource(p, sink, RejectCounter(), realtime=True).start()
+    assert len(sink.take(1)) == 1  # the second frame is a minute away
+    src.stop()
+    assert not src.running and src.done.is_set() and src.frames == 1
+
+
+def test_a_failing_loop_is_counted_never_raised(tmp_path, monkeypatch):
+    """The shared safe-run wrapper: an exception escaping a source's loop is counted as
+    ``internal``; the file source still reports done."""
+    p = _write(tmp_path / "a.ndjson", [frame_to_bytes(_frame()).decode()])
+    rc = RejectCounter()
+    src = FileSource(p, Collector(), rc, realtime=False)
+    monkeypatch.setattr(src, "_lines", lambda f: 1 / 0)
+    src.start()
+    assert src.wait(WAIT_S)
+    assert rc.count("internal") == 1 and "ZeroDivisionError" in rc.snapshot().last_message
+    src.stop()
+
+
+def test_stop_before_start_and_right_after_start():
+    rc = RejectCounter()
+    for make in (lambda: UdpSource("127.0.0.1", 0, Collector(), rc), lambda: OscSource("127.0.0.1", 0, Collector(), rc)):
+        make().stop()  # never started: releases the port, no thread to join
+        src = make().start()
+        src.stop()  # before the thread is (surely) in its loop: still returns
+        assert not src.running
+    with pytest.raises(ParamError, match="clock"):
+        UdpSource("127.0.0.1", 0, Collector(), rc, clock=123)
 
 
 def test_file_source_loop_keeps_time_increasing(tmp_path):
@@ -374,8 +433,9 @@ def test_make_source_specs(tmp_path):
     sink = Collector()
     assert make_source("sim:exp2", sink, rc) is None
     p = _write(tmp_path / "a.ndjson", [frame_to_bytes(_frame()).decode()])
-    fs = make_source(f"file:{p}", sink, rc, realtime=False)
-    assert isinstance(fs, FileSource) and fs.realtime is False
+    clock = ManualClock()
+    fs = make_source(f"file:{p}", sink, rc, realtime=False, clock=clock, sleep=clock.sleep)
+    assert isinstance(fs, FileSource) and fs.realtime is False and fs._clock is clock
     u = make_source("udp:127.0.0.1:0", sink, rc)
     try:
         assert isinstance(u, UdpSource) and u.port > 0

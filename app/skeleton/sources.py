@@ -1,16 +1,18 @@
 """Skeleton sources: everything that feeds validated ``skel/1`` frames into riskspace.
 
 Every source delivers :class:`~app.skeleton.frame.SkeletonFrame` objects to a sink callable
-``sink(frame, received_s)`` (``received_s`` = :func:`time.monotonic` at receipt) and counts
-what it refuses in a :class:`~app.skeleton.format.RejectCounter` (reasons: the
-:data:`~app.skeleton.format.REASONS` of :func:`~app.skeleton.format.parse_frame` --
-including ``body_size``, ``duplicate_t`` and ``out_of_order`` -- the drops of the bounded
-intake, :data:`~app.skeleton.format.DROP_REASONS` (``superseded``, ``rate``, ``not_allowed``,
-``senders``), plus the source-level codes ``osc_parse``, ``osc_address``, ``osc_joint``,
-``osc_value``, ``io`` and ``internal``). Every frame handed to the sink is counted with
-``rejects.accept()``, every datagram or frame that is not by exactly one reason. A
-thread-backed source never lets an exception escape its loop: bad input is counted, an exception raised by the sink
-is logged and counted in the source's ``sink_errors``, and the loop goes on.
+``sink(frame, received_s)`` (``received_s``: the source's clock at receipt, :func:`time.monotonic`
+unless one is injected) and counts what it refuses in a
+:class:`~app.skeleton.format.RejectCounter` (reasons: the :data:`~app.skeleton.format.REASONS`
+of :func:`~app.skeleton.format.parse_frame` -- including ``body_size``, ``duplicate_t`` and
+``out_of_order`` -- the drops of the bounded intake, :data:`~app.skeleton.format.DROP_REASONS`
+(``superseded``, ``rate``, ``not_allowed``, ``senders``), plus the source-level codes
+``osc_parse``, ``osc_address``, ``osc_joint``, ``osc_value``, ``io`` and ``internal``). Every
+frame handed to the sink is counted with ``rejects.accept()``, every datagram or frame that is
+not by exactly one reason. The thread-backed sources share one base, :class:`_ThreadedSource`
+(start / stop / running, an injectable clock), and never let an exception escape their loop:
+bad input is counted, an exception raised by the sink is logged and counted in the source's
+``sink_errors``, and the loop goes on.
 
 * :class:`UdpSource` -- one ``skel/1`` JSON object per UDP datagram.
 * :class:`OscSource` -- the KinectV2-OSC layout (microcosm/KinectV2-OSC, ``MessageBuilder.cs``):
@@ -145,6 +147,84 @@ class _Delivering:
     def stats(self) -> dict:
         return {"kind": self.kind, "frames": self.frames, "sink_errors": self.sink_errors,
                 "last_received_s": self.last_received_s}
+
+
+class _ThreadedSource(_Delivering):
+    """A source whose receiving loop, :meth:`_run`, runs in one daemon thread.
+
+    It owns :meth:`start` / :meth:`stop` / :attr:`running` and the safe-run wrapper: whatever
+    escapes :meth:`_run` is logged and counted as ``internal``, never raised. A subclass writes
+    :meth:`_run` (it ends when :attr:`_stop` is set), and where it needs them :meth:`_wake`
+    (make a blocked loop see the stop), :meth:`_close` (release the socket, after the thread
+    ended) and :meth:`_finished` (run in the thread as it ends).
+
+    ``clock``: the source's clock (``received_s``, rate limits, pacing; tests inject one).
+    ``sleep``: ``sleep(seconds)``, a pause on that clock (a test clock advances itself there);
+    None: a real-time wait that :meth:`stop` interrupts."""
+
+    def __init__(self, sink, rejects: RejectCounter | None, *, clock=time.monotonic, sleep=None):
+        super().__init__(sink, rejects)
+        if not callable(clock):
+            raise ParamError("clock", f"must be callable clock() -> seconds, got {clock!r}")
+        if sleep is not None and not callable(sleep):
+            raise ParamError("sleep", f"must be callable sleep(seconds) or None, got {sleep!r}")
+        self._clock = clock
+        self._sleep = sleep
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _thread_name(self) -> str:
+        return f"{self.kind}-source:{self._where()}"
+
+    def _where(self) -> str:
+        """What the thread's name says after the kind: the port, the file."""
+        return ""
+
+    def start(self):
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run_safe, name=self._thread_name(), daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._wake()
+            self._thread.join(timeout_s)
+            self._thread = None
+        self._close()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _pause(self, seconds: float) -> bool:
+        """Wait ``seconds`` on the source's clock; True if :meth:`stop` was called."""
+        if self._sleep is None:
+            return self._stop.wait(seconds)
+        self._sleep(seconds)
+        return self._stop.is_set()
+
+    def _run_safe(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001  (a source thread never dies with an exception)
+            log.exception("%s source %s: the loop failed", self.kind, self._where())
+            self._reject("internal", f"{self.kind} source {self._where()} failed: {type(exc).__name__}: {exc}")
+        finally:
+            self._finished()
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _wake(self) -> None:
+        """Called by :meth:`stop` (after :attr:`_stop` is set) before it joins the thread."""
+
+    def _close(self) -> None:
+        """Called by :meth:`stop` once the thread has ended (or was never started)."""
+
+    def _finished(self) -> None:
+        """Called in the thread as :meth:`_run` ends, however it ends."""
 
 
 class _Stream:
@@ -424,7 +504,7 @@ def _check_port(port) -> int:
 
 
 # ------------------------------------------------------------------------------ UDP
-class UdpSource(_Delivering):
+class UdpSource(_ThreadedSource):
     """A daemon thread reading one ``skel/1`` JSON frame per datagram on ``host:port``, through
     the bounded intake of the module docstring.
 
@@ -446,10 +526,9 @@ class UdpSource(_Delivering):
                  allow=None, max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
                  max_datagram_hz: float | None = DEFAULT_UDP_DATAGRAM_HZ, max_total_hz: float | None = DEFAULT_UDP_TOTAL_HZ,
                  clock=time.monotonic):
-        super().__init__(sink, rejects)
+        super().__init__(sink, rejects, clock=clock)
         self.host = host
         self.allow = _allow_list(allow)
-        self._clock = clock
         self._poll_s = float(poll_s)
         self.intake = Intake(self._deliver, self.rejects, max_rate_hz=max_rate_hz)
         self._buckets = _Buckets(max_datagram_hz, max_total_hz)
@@ -465,28 +544,15 @@ class UdpSource(_Delivering):
         self.kernel_drops = 0  # counted as "kernel" rejects when read (Linux; every KERNEL_DROPS_EVERY_S)
         self._drops_lock = threading.Lock()
         self.datagrams = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
-    def start(self) -> "UdpSource":
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=f"udp-source:{self.port}", daemon=True)
-            self._thread.start()
-        return self
+    def _where(self) -> str:
+        return str(self.port)
 
-    def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            self._thread = None
+    def _close(self) -> None:
         try:
             self._sock.close()
         except OSError:
             pass
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
 
     def stats(self) -> dict:
         return {**super().stats(), "datagrams": self.datagrams, "kernel_drops": self.kernel_drops,
@@ -559,7 +625,7 @@ class UdpSource(_Delivering):
                     if self._stop.is_set() or sock.fileno() < 0:
                         return
                     self._reject("io", f"udp recvfrom failed: {exc}")
-                    self._stop.wait(0.05)  # e.g. ICMP errors on some systems: do not spin
+                    self._pause(0.05)  # e.g. ICMP errors on some systems: do not spin
                     return
                 try:
                     if not on_datagram(view, n, addr, clock()):
@@ -643,7 +709,7 @@ def _osc_server_class():
     return _Server
 
 
-class OscSource(_Delivering):
+class OscSource(_ThreadedSource):
     """KinectV2-OSC receiver (python-osc ``BlockingOSCUDPServer`` in a daemon thread).
 
     Joint messages are gathered per body; a frame (one body, camera frame, metres, ``t`` = the
@@ -676,11 +742,10 @@ class OscSource(_Delivering):
                  clock=time.monotonic):
         from pythonosc.dispatcher import Dispatcher
 
-        super().__init__(sink, rejects)
+        super().__init__(sink, rejects, clock=clock)
         self.allow = _allow_list(allow)
         self._buckets = _Buckets(max_datagram_hz, max_total_hz)
         self.intake = Intake(self._deliver, self.rejects, max_rate_hz=max_rate_hz)
-        self._clock = clock
         if sensor not in SENSOR_MAPS:
             raise ParamError("sensor", f"unknown sensor {sensor!r}; choose one of {', '.join(SENSOR_MAPS)}")
         if units not in UNITS:
@@ -711,26 +776,19 @@ class OscSource(_Delivering):
         except (socket.gaierror, UnicodeError) as exc:
             raise ParamError("host", f"cannot resolve {host!r}: {exc}") from None
         self.port = self._server.server_address[1]
-        self._thread: threading.Thread | None = None
 
-    def start(self) -> "OscSource":
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._serve, name=f"osc-source:{self.port}", daemon=True)
-            self._thread.start()
-        return self
+    def _where(self) -> str:
+        return str(self.port)
 
-    def stop(self, timeout_s: float = 2.0) -> None:
-        if self._thread is not None:
+    def _wake(self) -> None:
+        if self._thread.is_alive():
             self._server.shutdown()  # returns once serve_forever has left (<= poll_s)
-            self._thread.join(timeout_s)
-            self._thread = None
+
+    def _close(self) -> None:
         self._server.server_close()
 
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def _serve(self) -> None:
+    def _run(self) -> None:
+        # serve_forever is entered at least once, so a shutdown() that comes before it still returns
         while True:
             try:
                 self._server.serve_forever(poll_interval=self._poll_s)
@@ -738,7 +796,8 @@ class OscSource(_Delivering):
             except Exception:  # noqa: BLE001  (never die: log, count, serve on)
                 log.exception("osc source: server loop error")
                 self._reject("internal", "OSC server loop error (see the log)")
-                time.sleep(0.01)
+                if self._pause(0.01):
+                    return
 
     # -- message handling (server thread only) ----------------------------------------
     def _on_message(self, address: str, *args) -> None:
@@ -860,7 +919,7 @@ class OscSource(_Delivering):
 
 
 # ------------------------------------------------------------------------------ file
-class FileSource(_Delivering):
+class FileSource(_ThreadedSource):
     """Replays an NDJSON file of ``skel/1`` frames (one per line; blank lines and lines starting
     with ``#`` skipped) in a daemon thread.
 
@@ -872,13 +931,14 @@ class FileSource(_Delivering):
     lines are counted (message ``NAME:LINE: ...``) and skipped; a line longer than
     :data:`MAX_FRAME_BYTES` is ``oversized`` and skipped without being read into memory whole.
     :attr:`done` is set when the replay has finished (never while looping, unless a pass had no
-    valid frame)."""
+    valid frame). ``clock`` / ``sleep``: the pacing's clock and pause (:class:`_ThreadedSource`;
+    ``received_s`` is read on that clock too)."""
 
     kind = "file"
 
     def __init__(self, path, sink, rejects: RejectCounter | None = None, realtime: bool = True, loop: bool = False,
-                 speed: float = 1.0):
-        super().__init__(sink, rejects)
+                 speed: float = 1.0, *, clock=time.monotonic, sleep=None):
+        super().__init__(sink, rejects, clock=clock, sleep=sleep)
         self.path = Path(path)
         if not self.path.is_file():
             raise ParamError("path", f"{self.path}: no such file (expected an NDJSON file of skel/1 frames)")
@@ -890,38 +950,17 @@ class FileSource(_Delivering):
         self.lines = 0
         self.passes = 0
         self.done = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._order = Intake(self._deliver, self.rejects, max_rate_hz=None, forget_after_s=math.inf)
-
-    def start(self) -> "FileSource":
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run_safe, name=f"file-source:{self.path.name}", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            self._thread = None
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the replay has finished; True if it has."""
         return self.done.wait(timeout_s)
 
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+    def _where(self) -> str:
+        return self.path.name
 
-    def _run_safe(self) -> None:
-        try:
-            self._run()
-        except Exception as exc:  # noqa: BLE001
-            log.exception("file source: replay failed")
-            self._reject("internal", f"replay of {self.path.name} failed: {type(exc).__name__}: {exc}")
-        finally:
-            self.done.set()
+    def _finished(self) -> None:
+        self.done.set()
 
     def _lines(self, f):
         """(line number, stripped bytes) of the file; over-long lines reported as None."""
@@ -981,12 +1020,13 @@ class FileSource(_Delivering):
                         continue
                     if self.realtime:
                         if wall0 is None:
-                            wall0, t_ref = time.monotonic(), frame.t_s
-                        delay = wall0 + (frame.t_s - t_ref) / self.speed - time.monotonic()
-                        if delay > 0 and self._stop.wait(delay):
+                            wall0, t_ref = self._clock(), frame.t_s
+                        delay = wall0 + (frame.t_s - t_ref) / self.speed - self._clock()
+                        if delay > 0 and self._pause(delay):
                             return
-                    self._order.offer(frame.sensor, frame.t_s, frame, 0.0)
-                    self._order.deliver_due(0.0, force=True)
+                    now = self._clock()
+                    self._order.offer(frame.sensor, frame.t_s, frame, now)
+                    self._order.deliver_due(now, force=True)
             self.passes += 1
             if not self.loop or valid == 0:
                 return
