@@ -13,7 +13,8 @@ the wire). The faulted drive is rotated over the six joints.
 
 Fault kinds: ``silent`` (the drive stops answering, still executes), ``garbage`` (noise around
 its answers), ``overtemperature`` (error answers, power stage off), ``port_lost`` (its port
-vanishes: the other five are measured), ``loop_stall`` (the control loop stops publishing).
+vanishes: the other five are measured), ``loop_stall`` (the control loop stops publishing); and
+``estop`` (an emergency stop requested from another thread, as the API does: no fault).
 
 A trial that stops for another reason than the injected fault (this shared machine can stall a
 whole process for longer than the answer timeout) is repeated and counted as ``discarded``.
@@ -31,9 +32,9 @@ import time
 
 import numpy as np
 
-KINDS = ("silent", "garbage", "overtemperature", "port_lost", "loop_stall")
+KINDS = ("silent", "garbage", "overtemperature", "port_lost", "loop_stall", "estop")
 EXPECTED = {"silent": "drive_timeout", "garbage": "line_noise", "overtemperature": "drive_error", "port_lost": "port_lost",
-            "loop_stall": "loop_stall"}
+            "loop_stall": "loop_stall", "estop": "estop"}
 TARGET_MS = 40.0
 STEADY_MS = 10.0  # a trial whose stream cycles all stayed within two periods: the machine did not hold the streamer up
 
@@ -64,7 +65,7 @@ class BenchEngine:
             self.frozen = int((time.monotonic() - self.t0) * 1000)
 
 
-def _inject(kind: str, emu, eng, joint: str):
+def _inject(kind: str, emu, eng, joint: str, streamer=None):
     if kind == "silent":
         emu.drive(joint).mute = True
     elif kind == "garbage":
@@ -75,6 +76,8 @@ def _inject(kind: str, emu, eng, joint: str):
         emu.unplug(emu.joints[joint].port)
     elif kind == "loop_stall":
         eng.freeze()
+    elif kind == "estop":
+        threading.Thread(target=streamer.estop, daemon=True).start()
     else:
         raise ValueError(kind)
 
@@ -98,7 +101,7 @@ def run_trial(kind: str, joint: str, *, char_delay: bool = True, stream: dict | 
         if not streamer.armed:
             return {"kind": kind, "joint": joint, "ok": False, "stop": (streamer.status()["last_stop"] or {}).get("kind")}
         t_fault = time.monotonic()
-        _inject(kind, emu, eng, joint)
+        _inject(kind, emu, eng, joint, streamer)
         t_end = time.monotonic() + 5.0
         while time.monotonic() < t_end:
             st = streamer.status()
