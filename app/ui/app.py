@@ -11,6 +11,11 @@ Threads (none of them is the control loop, and none holds anything the loop wait
   ``engine.set_params`` and runs start/pause/reset/step, scenario and recording commands;
 * ``ui-drives`` (:class:`~app.ui.drives.DriveMonitor`): ``drives.status()`` at 2 Hz.
 
+Who may do what is decided on the server (:mod:`app.ui.guard`): a foreign ``Origin`` or ``Host``
+never gets past the handshake; a browser that may not change anything has its messages dropped
+before viser stores or broadcasts them (and sees its controls disabled); arming needs the token
+(:class:`Gate`); while the drives are armed, reset, step, scenario, task and controller wait.
+
 The scene's kinematics use the UI's own :class:`~app.robot.model.RobotModel` (pinocchio's data
 is not thread-safe and the loop owns the engine's).
 """
