@@ -68,6 +68,19 @@ MAX_STEP_PERIODS = 4  # a step may cover the engine's motion of at most this man
 SENT_UNCONFIRMED = "sent (answer mode 1: not confirmed)"
 
 
+def bounded_step(q, q_prev, lo, hi, v_max, dt_s):
+    """The streamer's command limit: ``q`` clipped into ``[lo, hi]``, then the step from
+    ``q_prev`` cut to ``v_max dt``. Returns ``(q_new, cut, pos_cut)`` with the per-joint flags
+    of a speed cut and a position cut (beyond :data:`CLIP_TOL_RAD`). The engine commands
+    inside the same limits, so both flags stay False (tests/test_drives_clip.py)."""
+    step_max = v_max * dt_s
+    q_lim = np.clip(q, lo, hi)
+    want = q_lim - q_prev
+    cut = np.abs(want) > step_max + CLIP_TOL_RAD
+    pos_cut = np.abs(q_lim - q) > CLIP_TOL_RAD
+    return q_prev + np.clip(want, -step_max, step_max), cut, pos_cut
+
+
 class DriveArmError(RiskspaceError):
     """Arming was refused; the message names the joint / port and the reason."""
 
@@ -410,13 +423,8 @@ class DriveStreamer:
             if t_engine is not None and t_engine_prev is not None and t_engine > t_engine_prev:
                 dt = min(max(t_engine - t_engine_prev, period), MAX_STEP_PERIODS * period)
             t_engine_prev = t_engine
-            step_max = v_max * dt
             q_prev = np.array([a.q_cmd for a in self._axes])
-            q_lim = np.clip(q, lo, hi)
-            want = q_lim - q_prev
-            cut = np.abs(want) > step_max + CLIP_TOL_RAD
-            pos_cut = np.abs(q_lim - q) > CLIP_TOL_RAD
-            q_new = q_prev + np.clip(want, -step_max, step_max)
+            q_new, cut, pos_cut = bounded_step(q, q_prev, lo, hi, v_max, dt)
             with self._pub:
                 for a, qn, c, pc in zip(self._axes, q_new, cut, pos_cut):
                     a.q_cmd = float(qn)
