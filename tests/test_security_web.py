@@ -775,3 +775,33 @@ def test_ui_messages_are_bounded(ui):
         assert e.value.rcvd is not None and e.value.rcvd.code == 1009  # message too big
 
     _in_thread(go)
+
+
+def test_origin_policy_rules():
+    from app.api.security import OriginPolicy
+
+    p = OriginPolicy("127.0.0.1")
+    ok = [("127.0.0.1:8000", None), ("localhost:8000", None), ("[::1]:8000", None), ("LOCALHOST:8000", "http://localhost:8000/"),
+          ("127.0.0.1:8000", "http://127.0.0.1:8000")]
+    for host, origin in ok:
+        assert p.check(host, origin, 8000, "127.0.0.1") is None, (host, origin)
+    bad = [(None, None, 400), ("evil.example:8000", None, 421), ("127.0.0.1", None, 421), ("127.0.0.1:80", None, 421),
+           ("127.0.0.1:8000@evil", None, 421), ("::1:8000", None, 421), ("127.0.0.1:8000", "http://evil.example", 403),
+           ("127.0.0.1:8000", "null", 403), ("127.0.0.1:8000", "https://127.0.0.1:8000", 403),
+           ("127.0.0.1:8000", "http://127.0.0.1:8001", 403)]
+    for host, origin, status in bad:
+        assert p.check(host, origin, 8000, "127.0.0.1")[0] == status, (host, origin)
+    # a wildcard bind: the interface the request came in on, and the literal bound address
+    w = OriginPolicy("0.0.0.0")
+    assert w.check("192.168.1.5:8080", "http://192.168.1.5:8080", 8080, "192.168.1.5") is None
+    assert w.check("0.0.0.0:8080", None, 8080, "127.0.0.1") is None
+    assert w.check("robot.lan:8080", None, 8080, "192.168.1.5")[0] == 421
+    assert OriginPolicy("::").check("[::]:8000", None, 8000, "::1") is None
+    # --allow-host NAME (server's port) or NAME:PORT (exactly); --allow-origin URL
+    a = OriginPolicy("127.0.0.1", allow_origins=["https://ops.example/"], allow_hosts=["robot.lan", "localhost:9090"])
+    assert a.check("robot.lan:8080", "http://robot.lan:8080", 8080, "127.0.0.1") is None
+    assert a.check("robot.lan:8081", None, 8080, "127.0.0.1")[0] == 421
+    assert a.check("localhost:9090", "http://localhost:9090", 8080, "127.0.0.1") is None  # an ssh tunnel on another port
+    assert a.check("robot.lan:8080", "https://ops.example", 8080, "127.0.0.1") is None
+    with pytest.raises(ValueError):
+        OriginPolicy("127.0.0.1", allow_hosts=["http://robot.lan/"])

@@ -25,7 +25,6 @@ import json
 from collections.abc import Iterable
 
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
-WILDCARDS = ("0.0.0.0", "::", "[::]", "")
 
 
 def is_loopback(host: str) -> bool:
@@ -93,7 +92,7 @@ class OriginPolicy:
         names = set(LOOPBACK_NAMES) | {self.bound_host}
         if local_host:
             names.add(host_name(local_host))
-        return names - {"", "[::]"}
+        return names - {""}  # a wildcard bind ("0.0.0.0", "[::]") stays: an IP literal is never a rebound name
 
     def host_ok(self, host: str, port: int, local_host: str | None = None) -> bool:
         parsed = split_host(host)
