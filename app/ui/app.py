@@ -42,6 +42,7 @@ from app.ui.status import badge_html, status_html
 from app.ui.tuning import CommandWorker, Job, TuningPanel
 
 FRAME_HZ = 30.0
+MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two frames
 STATIC_DIR = Path(__file__).with_name("static")
 
 
@@ -417,10 +418,11 @@ class UiServer:
             k += 1
             next_t += period
             delay = next_t - time.perf_counter()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
+            if delay <= 0:
                 next_t = time.perf_counter()
+            # never straight back into server.atomic(): viser sends the broadcast only while no
+            # atomic block is open, and a loop that is behind would otherwise starve every page
+            self._stop.wait(max(delay, MIN_GAP_S))
 
     def _frame(self, k: int):
         snap = self.engine.snapshot() or {}
