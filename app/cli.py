@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine_args(sp)
     sp.add_argument("--drives", help="drives TOML: stream to FAULHABER MCDC drives once armed (UI toggle or POST /api/drives)")
     sp.add_argument("--no-ui", action="store_true", help="API only")
-    sp.add_argument("--host", default="127.0.0.1", help="bind address (default %(default)s; beyond loopback the API needs a token)")
+    sp.add_argument("--host", default="127.0.0.1", help="bind address (default %(default)s; beyond loopback every change needs the token, arming always does)")
     sp.add_argument("--ui-port", type=int, default=8080, help="UI port (default %(default)s)")
     sp.add_argument("--api-port", type=int, default=8000, help="API port (default %(default)s)")
     sp.add_argument("--recordings", default="recordings", help="folder of recordings made from the UI/API (default %(default)s)")
