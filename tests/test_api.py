@@ -99,6 +99,21 @@ def test_skeleton_post_valid_and_malformed(client, server):
     assert client.health()["loop_alive"]  # never fatal
 
 
+def test_skeleton_post_counts_accepted_and_refuses_stale_stamps(client, server):
+    """Issue 9: frames posted to the API are counted as accepted, and a t that does not increase
+    (per sensor) is refused and counted, as on every other source."""
+    eng = server[0]
+    acc0, dup0 = eng.rejects.accepted, eng.rejects.count("duplicate_t") + eng.rejects.count("out_of_order")
+    client.skeleton(_valid_frame(t=500.0))
+    client.skeleton(_valid_frame(t=500.5))
+    for t in (500.5, 499.0):
+        with pytest.raises(ApiClientError) as e:
+            client.skeleton(_valid_frame(t=t))
+        assert e.value.status == 400 and e.value.field in ("duplicate_t", "out_of_order")
+    assert eng.rejects.accepted == acc0 + 2
+    assert eng.rejects.count("duplicate_t") + eng.rejects.count("out_of_order") == dup0 + 2
+
+
 def test_recordings_and_replay(client, server, tmp_path):
     from app.runtime.replay import replay
 

@@ -35,7 +35,8 @@ from app import __version__
 from app.api.security import GuardMiddleware, OriginPolicy, is_loopback  # noqa: F401 - is_loopback: cli
 from app.errors import ParamError, RiskspaceError
 from app.runtime import params as P
-from app.skeleton.format import FrameError, parse_frame
+from app.skeleton.format import FrameError
+from app.skeleton.sources import ApiSource
 
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # fullmatch: "$" would let a trailing newline through
 MAX_BODY = 64 * 1024
@@ -94,6 +95,7 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
     recordings_dir = Path(recordings_dir)
     arm_token = arm_token if arm_token is not None else token
     policy = OriginPolicy(host, allow_origins, allow_hosts)
+    api_source = ApiSource(lambda frame, _received: engine.push_frame(frame, "api"), engine.rejects)
     app = FastAPI(title="riskspace", version=__version__,
                   description="Risk-space virtual impedance control server: state, parameters, scenarios, skeletons, recordings, drives.")
 
@@ -192,12 +194,10 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         if ctype != "application/json":
             raise ApiError(415, "Content-Type must be application/json", "content-type")
         raw = await request.body()
-        try:
-            frame = parse_frame(raw)
+        try:  # validated, ordered (t per sensor) and counted like every other source
+            frame = api_source.push(raw)
         except FrameError as exc:
-            engine.rejects.reject(exc)
             raise ApiError(400, str(exc), exc.reason) from exc
-        engine.push_frame(frame, "api")
         return {"accepted": True, "bodies": len(frame.bodies)}
 
     @app.get("/api/recordings")
@@ -225,7 +225,10 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
 
     @app.get("/api/report")
     def report():
-        return engine.report()
+        rep = engine.report()
+        if drives is not None:  # what the drives were told vs what the engine commanded (issue 8: 0)
+            rep["streamer_clipped_steps"] = int(drives.status().get("clipped_steps", 0))
+        return rep
 
     @app.get("/api/drives")
     def drives_state():
