@@ -401,3 +401,14 @@ def test_replay_viewer_page(live, tmp_path):
         assert "frame" in page.inner_text("body")
     finally:
         viewer.stop()
+
+
+def test_status_shows_the_ssm_margin_and_what_the_limits_cut():
+    from app.ui.status import risk_html
+
+    snap = {"params": {"ssm": True, "dbar_C_m": 0.25, "sigma_thre": 0.01}, "ssm_margin_m": -0.02, "ssm_scale": 0.0,
+            "saturation": {"bound": "speed", "joint": "wrist_pitch", "task_scale": 0.4, "avoidance_scale": 1.0}}
+    html = risk_html(snap)
+    assert "SSM margin" in html and "protective stop" in html and "task at 0 %" in html
+    assert "speed limit wrist_pitch: task ×0.40" in html
+    assert "SSM margin" not in risk_html({**snap, "params": {"ssm": False}})

@@ -97,10 +97,21 @@ def risk_html(snap: dict, max_pairs: int = 8) -> str:
         where = "in the boundary layer" if rel == "<" else "outside the boundary layer"
         sig = f"{fmt(smin)} {rel} σ_thre {fmt(thre)} <span style='color:#868e96'>({where})</span>"
     rows.append(_row("σ_min", sig))
+    if p.get("ssm"):
+        mg, scale = snap.get("ssm_margin_m"), snap.get("ssm_scale")
+        words = "—" if mg is None else (f"{fmt(mg, 'm')} · task at {100 * (scale or 0):.0f} %"
+                                        + (" · <b>protective stop</b>" if mg < 0 else ""))
+        rows.append(_row("SSM margin", words + " <span style='color:#868e96'>(d − S_p, ISO/TS 15066)</span>",
+                         alert=mg is not None and mg < 0))
     extra = []
     if snap.get("b_f") not in (None, 1.0):
         extra.append(f"damping ×{fmt(snap.get('b_f'), digits=3)} (33)")
-    if snap.get("saturated"):
+    sat = snap.get("saturation") or {}
+    if sat.get("bound") not in (None, "none"):
+        who = f" {sat['joint']}" if sat.get("joint") is not None else ""
+        extra.append(f"{sat['bound']} limit{who}: task ×{sat.get('task_scale', 1):.2f}"
+                     + (f", avoidance ×{sat.get('avoidance_scale', 1):.2f}" if sat.get("avoidance_scale", 1) < 1 else ""))
+    elif snap.get("saturated"):
         extra.append("acceleration limited")
     if extra:
         rows.append(_row("law", ", ".join(extra)))
