@@ -42,6 +42,7 @@ FLOAT_DECIMALS = 6
 MD_COLUMNS = (
     ("collisions", "contacts", "{:d}"),
     ("min_distance_m", "clearance [m]", "{:.3f}"),
+    ("min_self_distance_m", "self [m]", "{:.3f}"),
     ("clearance_over_dbar_C", "clr/d̄_C", "{:.2f}"),
     ("max_joint_speed_ratio", "q̇/q̇max", "{:.2f}"),
     ("max_joint_accel_ratio", "q̈/q̈max", "{:.2f}"),
@@ -186,7 +187,9 @@ def _goal_failures(row: dict, dbar: float) -> list[str]:
     below 0.5 d̄_C, joint speed or acceleration ratio above 1 (where the report has them)."""
     out = []
     if row.get("collisions", 0):
-        out.append(f"{row['collisions']} contact(s)")
+        d_self = row.get("min_self_distance_m")
+        self_hit = d_self is not None and d_self <= 0.0
+        out.append(f"{row['collisions']} contact(s)" + (f" (self-collision: min self distance {d_self:.3f} m)" if self_hit else ""))
     clr = row.get("min_distance_m")
     if clr is not None and clr < 0.5 * dbar - 1e-9:
         out.append(f"clearance {clr:.3f} m < {0.5 * dbar:.3f} m")
@@ -265,7 +268,7 @@ def format_markdown(s: dict) -> str:
              "",
              f"d̄_C = {dbar:g} m, goal margin 0.5·d̄_C = {s['margin_m']:g} m, loop {s['rate_hz']:g} Hz, headless "
              "(frames on the tick clock). Clearance = closest approach of any robot capsule to any person capsule "
-             "over the run (negative: penetration). `avoidable`: physically avoidable from geometry and joint limits "
+             "over the run (negative: penetration); *self*: closest approach between the arm's own links (contacts count both). `avoidable`: physically avoidable from geometry and joint limits "
              "alone (app/sim/avoidability.py); *best*: the clearance its coarse search finds achievable (an estimate, "
              "not a bound); ✔/✘ in *goal*: contacts 0, clearance ≥ 0.5·d̄_C, speed and acceleration ratios ≤ 1.", ""]
     head = ["motion", "avoidable", "best [m]", "ctrl"] + [c[1] for c in MD_COLUMNS] + ["goal"]
