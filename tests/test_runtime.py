@@ -114,7 +114,7 @@ def test_record_replay_is_bit_for_bit(tmp_path):
     for f in ("ticks", "min_distance_m", "max_risk_norm", "region_switches", "time_in_region_s"):
         assert res.report[f] == live[f], f
     # what if: a different parameter changes the outcome and is reported
-    what_if = replay(path, {"k_r": 400.0})
+    what_if = replay(path, {"k_r": 150.0})
     assert what_if.max_state_diff_rad > 0 and not what_if.identical
 
 

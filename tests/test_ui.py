@@ -167,8 +167,8 @@ def test_replay_frames_match_replay(tmp_path):
     assert np.array_equal(data.final_q, ref.engine.q) and data.report == ref.report
     assert 50 <= len(data.frames) <= 80 and all(np.diff(data.times) > 0)  # ~30 Hz over 2 s
     assert any(f["params"]["k_r"] == 150.0 for f in data.frames)
-    whatif = collect_frames(run, {"k_r": 400.0})
-    assert whatif.max_state_diff_rad > 0 and all(f["params"]["k_r"] == 400.0 for f in whatif.frames)
+    whatif = collect_frames(run, {"k_r": 150.0})
+    assert whatif.max_state_diff_rad > 0 and all(f["params"]["k_r"] == 150.0 for f in whatif.frames)
 
 
 # ---------------------------------------------------------------------------- browser
