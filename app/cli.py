@@ -27,6 +27,8 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.loop or args.find_max_rate:
+        return _cmd_bench_loop(args)
     from app.bench import format_report, run_bench
 
     results = [run_bench("numba", ticks=args.ticks), run_bench("numba", ticks=args.ticks, bounded=False)]
@@ -37,6 +39,20 @@ def _cmd_bench(args) -> int:
         print(json.dumps(results, indent=2))
     else:
         print(format_report(results))
+    return 0
+
+
+def _cmd_bench_loop(args) -> int:
+    """The live loop as serve runs it (app.bench_loop): 3 clients on /api/state, --ui a browser too."""
+    from app.bench_loop import find_max_rate, format_loop_report, format_max_rate, run_loop_bench
+
+    log = (lambda msg: print(msg, file=sys.stderr)) if not args.json else None
+    if args.find_max_rate:
+        res = find_max_rate(args.seconds, ui=args.ui, kernel_ticks=args.ticks, log=log)
+        print(json.dumps(res, indent=2) if args.json else format_max_rate(res))
+        return 0
+    res = run_loop_bench(args.seconds, args.rate, ui=args.ui, kernel_ticks=args.ticks, log=log)
+    print(json.dumps(res, indent=2) if args.json else format_loop_report(res))
     return 0
 
 
@@ -299,6 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--json", action="store_true", help="print the results as JSON")
     bp.add_argument("--ticks", type=int, default=20000, help="ticks timed on the fast path (default 20000)")
     bp.add_argument("--fast-only", action="store_true", help="skip the numpy and coal reference paths")
+    bp.add_argument("--loop", action="store_true",
+                    help="time the live loop as serve runs it (own process, API up, 3 clients polling /api/state at 30 Hz)")
+    bp.add_argument("--seconds", type=float, default=20.0, help="--loop: seconds measured (default %(default)s)")
+    bp.add_argument("--rate", type=float, default=1000.0, help="--loop: control loop rate [Hz] (default %(default)s)")
+    bp.add_argument("--ui", action="store_true", help="--loop: also the viser UI with a headless Chromium on the page")
+    bp.add_argument("--find-max-rate", action="store_true",
+                    help="--loop at 1k, 2k, 5k, 10k, 20k Hz (--seconds each): the highest rate with overruns <= 1 %%")
     bp.set_defaults(fn=_cmd_bench)
     ev = sub.add_parser("evaluate", help="safety battery: every human motion x controller headless (DIR/summary.json|md, clearance.png)")
     ev.add_argument("--motions", metavar="DIR", help="folder of NAME.ndjson skel/1 motions (default: the built-in library)")
