@@ -1,8 +1,8 @@
 """Skeleton inputs composed at the top: the CLI's ``--source`` spec turned into a source.
 
-``file:PATH.ndjson`` -> :class:`~app.skeleton.sources.FileSource`, ``udp:HOST:PORT[?allow=IP,...]``
--> :class:`~app.skeleton.sources.UdpSource`, ``osc:HOST:PORT[?allow=IP,...]`` ->
-:class:`~app.skeleton.sources.OscSource`, ``sim:NAME`` -> None (the engine drives the simulated
+``file:PATH.ndjson`` -> :class:`~app.skeleton.file.FileSource`, ``udp:HOST:PORT[?allow=IP,...]``
+-> :class:`~app.skeleton.udp.UdpSource`, ``osc:HOST:PORT[?allow=IP,...]`` ->
+:class:`~app.skeleton.osc.OscSource`, ``sim:NAME`` -> None (the engine drives the simulated
 scenario itself; NAME is checked against :data:`app.sim.scenarios.SCENARIOS`).
 
 This module stands above both :mod:`app.skeleton` (the sources) and :mod:`app.sim` (the
@@ -15,8 +15,11 @@ import urllib.parse
 
 from app.errors import ParamError
 from app.sim.scenarios import SCENARIOS
+from app.skeleton.file import FileSource
 from app.skeleton.format import RejectCounter
-from app.skeleton.sources import AllowList, FileSource, OscSource, UdpSource
+from app.skeleton.intake import AllowList
+from app.skeleton.osc import OscSource
+from app.skeleton.udp import UdpSource
 
 SPEC_FORMS = ("file:PATH.ndjson", "udp:HOST:PORT[?allow=IP,...]", "osc:HOST:PORT[?allow=IP,...]", "sim:NAME")
 

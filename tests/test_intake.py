@@ -1,6 +1,7 @@
 """Bounded skeleton intake (issue 9, item 5): latest-frame-wins over a real loopback socket,
 sender allow-lists, t order, body size, the accepted counter. No timed assertions: where
-timing matters the source gets an injected clock."""
+timing matters the source gets an injected clock; the tests of real sockets with threads are
+marked ``realtime``."""
 
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ from app.skeleton.format import (
 )
 from app.skeleton.frame import Body, SkeletonFrame
 from app.skeleton.joints import SENSOR_MAPS
-from app.skeleton.sources import AllowList, ApiSource, FileSource, Intake, OscSource, UdpSource
+from app.skeleton.intake import AllowList, Intake, _Buckets
+from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource
 
 WAIT_S = 3.0
 
@@ -85,6 +87,7 @@ def _send_all(port, datagrams, bind=("127.0.0.1", 0), tx=None):
 
 
 # ------------------------------------------------------------------ latest-frame-wins
+@pytest.mark.realtime
 def test_a_burst_on_a_real_socket_delivers_only_the_newest_and_counts_the_rest():
     clock, sink, rc = Clock(), Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock, max_datagram_hz=None)
@@ -112,6 +115,7 @@ def test_a_burst_on_a_real_socket_delivers_only_the_newest_and_counts_the_rest()
         src.stop()
 
 
+@pytest.mark.realtime
 def test_streams_of_different_senders_and_sensors_have_their_own_slot():
     clock, sink, rc = Clock(), Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock, max_datagram_hz=None)
@@ -139,6 +143,7 @@ def test_the_intake_rate_limit_with_an_injected_clock():
         Intake(lambda f, r: None, rc, max_rate_hz=-5)
 
 
+@pytest.mark.realtime
 def test_the_flood_benchmark_reports_every_datagram():
     """Bounded (0.2 s, 2000 frames, loopback): not a timing test -- it checks the accounting."""
     r = run_flood(seconds=0.2, rate_hz=10_000)
@@ -149,6 +154,7 @@ def test_the_flood_benchmark_reports_every_datagram():
 
 
 # ------------------------------------------------------------------ allow-list
+@pytest.mark.realtime
 def test_allow_list_drops_and_counts_other_senders():
     sink, rc = Sink(), RejectCounter()
     src = make_source("udp:127.0.0.1:0?allow=127.0.0.2", sink, rc, max_rate_hz=None)
@@ -189,6 +195,7 @@ def test_allow_list_parsing():
             make_source(bad, sink, rc)
 
 
+@pytest.mark.realtime
 def test_osc_allow_list_drops_other_senders():
     from pythonosc.udp_client import SimpleUDPClient
 
@@ -203,6 +210,7 @@ def test_osc_allow_list_drops_other_senders():
 
 
 # ------------------------------------------------------------------ t order
+@pytest.mark.realtime
 def test_out_of_order_and_duplicate_t_are_rejected_per_sender_and_sensor():
     sink, rc = Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
@@ -255,12 +263,10 @@ def test_file_and_api_sources_reject_t_going_backwards(tmp_path):
     p = tmp_path / "f.ndjson"
     p.write_text("\n".join(_wire(t).decode() for t in (1.0, 2.0, 2.0, 1.5, 3.0)) + "\n")
     sink, rc = Sink(), RejectCounter()
-    fs = FileSource(p, sink, rc, realtime=False).start()
-    assert fs.wait(WAIT_S)
-    assert [f.t_s for f in sink.take(3)] == [1.0, 2.0, 3.0]
+    FileSource(p, sink, rc, realtime=False).run()
+    assert [sink.q.get_nowait().t_s for _ in range(sink.q.qsize())] == [1.0, 2.0, 3.0]
     assert rc.count("duplicate_t") == 1 and rc.count("out_of_order") == 1 and rc.accepted == 3
     assert "f.ndjson:4" in rc.snapshot().last_message
-    fs.stop()
     api_rc = RejectCounter()
     api = ApiSource(Sink(), api_rc)
     api.push(_wire(5.0))
@@ -347,6 +353,7 @@ def test_crouching_sitting_and_partially_tracked_people_are_not_rejected():
     assert parse_frame(_frame_of(J * 0.01 + [1.5, 0, 1], state))
 
 
+@pytest.mark.realtime
 def test_body_size_rejects_are_counted_by_the_udp_source():
     sink, rc = Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc).start()
@@ -366,7 +373,8 @@ def test_body_size_rejects_are_counted_by_the_udp_source():
 
 
 # ------------------------------------------------------------------ accepted counter
-def test_accepted_counts_every_delivered_frame_and_merges_across_processes():
+@pytest.mark.realtime
+def test_accepted_counts_every_delivered_frame():
     sink, rc = Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -378,6 +386,11 @@ def test_accepted_counts_every_delivered_frame_and_merges_across_processes():
     finally:
         tx.close()
         src.stop()
+
+
+def test_accepted_counts_merge_across_processes():
+    rc = RejectCounter()
+    rc.accept(5)
     # EngineProcess shows the loop process's counter merged with the server process's (where
     # the sources count); merge_reject_json sums accepted too (it used to be dropped)
     child = {"accepted": 0, "rejected": 2, "by_reason": {"frame": 2}, "last_reason": "frame",
@@ -399,6 +412,7 @@ def test_high_volume_drops_do_not_hide_the_last_real_error():
     assert s.by_reason == {"body_size": 1, "superseded": 40} and s.last_message == "a 2 mm person"
 
 
+@pytest.mark.realtime
 def test_datagrams_the_kernel_dropped_are_counted_too():
     """A full socket buffer: the kernel drops datagrams the source never sees; on Linux their
     count is read from /proc/net/udp and counted as 'kernel' rejects."""
@@ -421,8 +435,6 @@ def test_datagrams_the_kernel_dropped_are_counted_too():
 
 
 def test_datagram_budgets_per_sender_and_in_all():
-    from app.skeleton.sources import _Buckets
-
     b = _Buckets(100.0, None)
     # a burst: 34 tokens banked per sender (two of the largest datagrams), then 100/s
     assert sum(b.take("a", 1, 0.0) for _ in range(50)) == 34
@@ -435,6 +447,7 @@ def test_datagram_budgets_per_sender_and_in_all():
     assert _Buckets(None, None).take("x", 10**6, 0.0)
 
 
+@pytest.mark.realtime
 def test_osc_frames_of_one_body_are_latest_wins_at_the_max_rate():
     from pythonosc.udp_client import SimpleUDPClient
 

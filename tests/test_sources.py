@@ -1,5 +1,6 @@
 """Skeleton sources over real loopback sockets and files: valid frames delivered, garbage
-counted and never fatal."""
+counted and never fatal. The file source runs in the test's thread on an injected clock; the
+tests of real sockets with threads (and of real-time waits) are marked ``realtime``."""
 
 from __future__ import annotations
 
@@ -48,6 +49,13 @@ class Collector:
             raise RuntimeError("sink failure (test)")
         self.q.put((frame, received_s))
 
+    def drain(self) -> list:
+        """The frames delivered so far, without waiting (a source run in the test's thread)."""
+        out = []
+        while not self.q.empty():
+            out.append(self.q.get_nowait()[0])
+        return out
+
     def take(self, n: int, timeout_s: float = WAIT_S) -> list:
         out = []
         deadline = time.monotonic() + timeout_s
@@ -84,6 +92,7 @@ def udp():
     src.stop()
 
 
+@pytest.mark.realtime
 def test_udp_delivers_valid_frames(udp):
     src, sink, rc, send = udp
     assert src.port > 0
@@ -96,6 +105,7 @@ def test_udp_delivers_valid_frames(udp):
     assert rc.accepted == 5 and rc.total == 0
 
 
+@pytest.mark.realtime
 def test_udp_garbage_is_counted_and_never_fatal(udp):
     src, sink, rc, send = udp
     bad = {
@@ -136,6 +146,7 @@ def test_udp_garbage_is_counted_and_never_fatal(udp):
     assert src.running
 
 
+@pytest.mark.realtime
 def test_udp_oversized_over_ipv6_loopback():
     """IPv6 carries UDP payloads up to 65527 bytes: one above MAX_DATAGRAM_BYTES (65507) is
     'oversized' (checked before decoding)."""
@@ -160,6 +171,7 @@ def test_udp_oversized_over_ipv6_loopback():
         src.stop()
 
 
+@pytest.mark.realtime
 def test_udp_survives_a_failing_sink_and_stops_quickly():
     rc, sink = RejectCounter(), Collector(fail_first=2)
     src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
@@ -201,6 +213,7 @@ def osc():
     src.stop()
 
 
+@pytest.mark.realtime
 def test_osc_full_body_gives_one_frame(osc):
     src, sink, rc, client = osc
     bid = 72057594037927936 + 12345  # Kinect v2 TrackingIds are 64-bit
@@ -219,6 +232,7 @@ def test_osc_full_body_gives_one_frame(osc):
     assert sink.q.empty() and rc.total == 0 and rc.accepted == 1  # hands ignored, no partial frame
 
 
+@pytest.mark.realtime
 def test_osc_two_bodies_and_consecutive_frames(osc):
     src, sink, rc, client = osc
     _send_body(client, 1)
@@ -229,6 +243,7 @@ def test_osc_two_bodies_and_consecutive_frames(osc):
     assert all(int((f.bodies[0].state == 2).sum()) == 25 for f in got)
 
 
+@pytest.mark.realtime
 def test_osc_partial_body_flushed_on_timeout(osc):
     src, sink, rc, client = osc
     _send_body(client, 7, joints=KINECT_V2_JOINTS[:10], hands=False)
@@ -238,6 +253,7 @@ def test_osc_partial_body_flushed_on_timeout(osc):
     assert list(st[:10]) == [2] * 10 and list(st[10:]) == [0] * 15
 
 
+@pytest.mark.realtime
 def test_osc_garbage_is_counted(osc):
     src, sink, rc, client = osc
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -261,6 +277,7 @@ def test_osc_garbage_is_counted(osc):
     assert src.running
 
 
+@pytest.mark.realtime
 def test_osc_legacy_three_arguments_and_kinect_v1_names():
     from pythonosc.udp_client import SimpleUDPClient
 
@@ -300,23 +317,22 @@ def test_file_source_fast_delivers_valid_lines_and_counts_invalid(tmp_path):
             lines.append(json.dumps({**f.to_json(), "t": float("inf")}))
     p = _write(tmp_path / "rec.ndjson", lines)
     rc, sink = RejectCounter(), Collector()
-    src = FileSource(p, sink, rc, realtime=False).start()
-    assert src.wait(WAIT_S)
-    got = sink.take(6)
+    src = FileSource(p, sink, rc, realtime=False).run()
+    assert src.done.is_set() and not src.running and src.lines == len(lines)
+    got = sink.drain()
     assert len(got) == 6 and all(_same(a, b) for a, b in zip(got, good))
     by = rc.snapshot().by_reason
     assert by == {"bad_json": 1, "sensor": 1, "non_finite": 1}, by
     assert "rec.ndjson:" in rc.snapshot().last_message
     assert rc.accepted == 6 and src.frames == 6
-    src.stop()
 
 
 def test_file_source_oversized_line_and_missing_file(tmp_path):
     p = _write(tmp_path / "big.ndjson", ['{"x": "' + "a" * 300_000 + '"}', frame_to_bytes(_frame()).decode()])
     rc, sink = RejectCounter(), Collector()
-    src = FileSource(p, sink, rc, realtime=False).start()
-    assert src.wait(WAIT_S)
-    assert len(sink.take(1)) == 1 and rc.count("oversized") == 1
+    FileSource(p, sink, rc, realtime=False).run()
+    assert len(sink.drain()) == 1 and rc.count("oversized") == 1
+    assert rc.snapshot().last_message.startswith("big.ndjson:1: line longer than")
     with pytest.raises(ParamError):
         FileSource(tmp_path / "nope.ndjson", sink, rc)
     with pytest.raises(ParamError):
@@ -353,15 +369,16 @@ def test_file_source_realtime_pacing(tmp_path):
     p = _write(tmp_path / "paced.ndjson", [frame_to_bytes(_frame(t=10.0 + 0.1 * k)).decode() for k in range(4)])
     for speed in (1.0, 3.0):
         sink, clock = ReceivedAt(), ManualClock()
-        src = FileSource(p, sink, RejectCounter(), realtime=True, speed=speed, clock=clock, sleep=clock.sleep).start()
-        assert src.wait(WAIT_S)
-        assert len(sink.take(4)) == 4
+        src = FileSource(p, sink, RejectCounter(), realtime=True, speed=speed, clock=clock, sleep=clock.sleep).run()
+        assert src.done.is_set() and len(sink.drain()) == 4
         np.testing.assert_allclose(clock.slept, [0.1 / speed] * 3, rtol=1e-9)
         np.testing.assert_allclose(sink.received, [100.0 + 0.1 * k / speed for k in range(4)], rtol=1e-12)
         assert src.stats()["last_received_s"] == sink.received[-1]
 
 
+@pytest.mark.realtime
 def test_file_source_stop_interrupts_a_long_pause(tmp_path):
+    """The default pause is a real-time wait that stop() cuts short."""
     p = _write(tmp_path / "slow.ndjson", [frame_to_bytes(_frame(t=t)).decode() for t in (1.0, 61.0)])
     sink = Collector()
     src = FileSource(p, sink, RejectCounter(), realtime=True).start()
@@ -370,19 +387,36 @@ def test_file_source_stop_interrupts_a_long_pause(tmp_path):
     assert not src.running and src.done.is_set() and src.frames == 1
 
 
+def test_file_source_stop_during_a_pause_ends_the_replay(tmp_path):
+    """The same on the injected clock: a stop that comes while the source pauses ends it there."""
+    p = _write(tmp_path / "slow.ndjson", [frame_to_bytes(_frame(t=t)).decode() for t in (1.0, 61.0, 62.0)])
+    sink, clock = Collector(), ManualClock()
+
+    def sleep(s):
+        clock.sleep(s)
+        src.stop()
+
+    src = FileSource(p, sink, RejectCounter(), realtime=True, clock=clock, sleep=sleep)
+    src.run()
+    assert clock.slept == [60.0] and len(sink.drain()) == 1
+    assert not src.running and src.done.is_set() and src.frames == 1
+
+
 def test_a_failing_loop_is_counted_never_raised(tmp_path, monkeypatch):
     """The shared safe-run wrapper: an exception escaping a source's loop is counted as
     ``internal``; the file source still reports done."""
     p = _write(tmp_path / "a.ndjson", [frame_to_bytes(_frame()).decode()])
+    import app.skeleton.file
+
     rc = RejectCounter()
     src = FileSource(p, Collector(), rc, realtime=False)
-    monkeypatch.setattr(src, "_lines", lambda f: 1 / 0)
-    src.start()
-    assert src.wait(WAIT_S)
+    monkeypatch.setattr(app.skeleton.file, "NdjsonReader", lambda *a: 1 / 0)
+    src.run()
+    assert src.done.is_set()
     assert rc.count("internal") == 1 and "ZeroDivisionError" in rc.snapshot().last_message
-    src.stop()
 
 
+@pytest.mark.realtime
 def test_stop_before_start_and_right_after_start():
     rc = RejectCounter()
     for make in (lambda: UdpSource("127.0.0.1", 0, Collector(), rc), lambda: OscSource("127.0.0.1", 0, Collector(), rc)):
@@ -396,11 +430,16 @@ def test_stop_before_start_and_right_after_start():
 
 def test_file_source_loop_keeps_time_increasing(tmp_path):
     p = _write(tmp_path / "loop.ndjson", [frame_to_bytes(_frame(t=0.1 * k)).decode() for k in range(3)])
-    sink = Collector()
-    src = FileSource(p, sink, RejectCounter(), realtime=False, loop=True).start()
-    got = sink.take(9)
-    src.stop()
-    assert len(got) == 9 and src.passes >= 3
+    got = []
+
+    def sink(frame, received_s):
+        got.append(frame)
+        if len(got) == 9:
+            src.stop()  # the sink ends the endless replay
+
+    src = FileSource(p, sink, RejectCounter(), realtime=False, loop=True)
+    src.run()
+    assert len(got) == 9 and src.passes == 3 and src.lines == 9
     t = [f.t_s for f in got]
     assert all(b > a for a, b in zip(t, t[1:]))
     np.testing.assert_allclose(t[:6], [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], atol=1e-9)
@@ -467,6 +506,7 @@ def test_make_source_rejects_unknown_options():
         make_source("udp:127.0.0.1:0", lambda f, r: None, RejectCounter(), sensor="kinect_v2")
 
 
+@pytest.mark.realtime
 def test_osc_group_bodies_of_one_sensor_frame():
     """group_s > 0: the bodies KinectV2-OSC sends in one burst become one multi-body frame."""
     from pythonosc.udp_client import SimpleUDPClient

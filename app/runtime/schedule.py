@@ -18,8 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.errors import ParamError
-from app.skeleton.format import MAX_FRAME_BYTES, FrameError, RejectCounter, parse_frame
+from app.skeleton.format import RejectCounter
 from app.skeleton.frame import SkeletonFrame
+from app.skeleton.ndjson import read_ndjson
 
 
 @dataclass(frozen=True)
@@ -71,20 +72,3 @@ class FrameSchedule:
         end = bisect_right(self.ticks, tick, lo=start)
         return end, list(self.frames[start:end])
 
-
-def read_ndjson(path: Path, rejects: RejectCounter | None = None):
-    """Yield the valid frames of an NDJSON file in order; bad lines are counted, never fatal."""
-    with open(path, "rb") as f:
-        for lineno, raw in enumerate(f, 1):
-            line = raw.strip()
-            if not line or line.startswith(b"#"):
-                continue
-            try:
-                frame = parse_frame(line, MAX_FRAME_BYTES)
-            except FrameError as exc:
-                if rejects is not None:
-                    rejects.reject(exc.reason, f"{path.name}:{lineno}: {exc}")
-                continue
-            if rejects is not None:
-                rejects.accept()
-            yield frame

@@ -133,8 +133,8 @@ def export_motions(directory, motions=None) -> list[Path]:
 def load_motion(path) -> Motion:
     """A motion from an NDJSON file of ``skel/1`` frames (name: the file's stem, or the header's;
     bad lines are skipped, as every file source does, and counted in ``rejected_lines``)."""
-    from app.runtime.schedule import read_ndjson
     from app.skeleton.format import RejectCounter
+    from app.skeleton.ndjson import read_ndjson
 
     path = Path(path)
     if not path.is_file():

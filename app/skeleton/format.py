@@ -43,7 +43,7 @@ upper) while a units mix-up is off by 1000x.
 
 Not checked here (stateful, per sender): the ordering of ``t`` -- the sources refuse a ``t``
 that is not newer than the last one accepted from the same sender and sensor
-(``duplicate_t`` / ``out_of_order``, see :mod:`app.skeleton.sources`).
+(``duplicate_t`` / ``out_of_order``, see :mod:`app.skeleton.intake`).
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ REASONS = (
 )
 
 # Datagrams the sources drop before or instead of delivering them (counted like rejects, by
-# these codes; see app.skeleton.sources): not a problem with the frame itself.
+# these codes; see app.skeleton.intake): not a problem with the frame itself.
 DROP_REASONS = (
     "superseded",  # a newer frame of the same sender+sensor replaced it before delivery
     "rate",  # the sender exceeded its datagram budget (dropped before decoding)
