@@ -16,8 +16,8 @@ class ApiSource(_Delivering):
     """Frames pushed by the HTTP API (``POST /api/skeleton``): :meth:`push` validates, counts
     and delivers in the caller's thread, and raises :class:`FrameError` (after counting it) on
     a bad body (also ``duplicate_t`` / ``out_of_order``: ``t`` not newer than the last accepted
-    frame of the same sensor, forgotten after :data:`FORGET_AFTER_S` of silence). An exception
-    raised by the sink propagates to the caller."""
+    frame of the same sensor, forgotten after :data:`~app.skeleton.intake.FORGET_AFTER_S` of
+    silence). An exception raised by the sink propagates to the caller."""
 
     kind = "api"
 

@@ -29,8 +29,8 @@ class FileSource(_ThreadedSource):
     :class:`~app.skeleton.ndjson.NdjsonReader` (a line longer than
     :data:`~app.skeleton.format.MAX_FRAME_BYTES` is ``oversized``, never read into memory whole).
     :attr:`done` is set when the replay has finished (never while looping, unless a pass had no
-    valid frame). ``clock`` / ``sleep``: the pacing's clock and pause (:class:`_ThreadedSource`;
-    ``received_s`` is read on that clock too)."""
+    valid frame). ``clock`` / ``sleep``: the pacing's clock and pause
+    (:class:`~app.skeleton.source_base._ThreadedSource`; ``received_s`` is read on that clock too)."""
 
     kind = "file"
 

@@ -155,7 +155,7 @@ def run_flood(sink=None, *, seconds: float = 2.0, rate_hz: float = 10_000.0, sen
     import subprocess
     import sys
 
-    from app.skeleton.sources import UdpSource
+    from app.skeleton.udp import UdpSource
 
     if not (0 < seconds <= 60 and 0 < rate_hz <= 100_000):
         raise ValueError("seconds in (0, 60], rate_hz in (0, 1e5]")

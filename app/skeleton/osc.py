@@ -102,7 +102,7 @@ class OscSource(_ThreadedSource):
     ``sensor`` picks the joint map (kinect_v2 names by default; kinect_v1 and azure_kinect use
     the names of :mod:`app.skeleton.joints`).
 
-    Bounded intake (module docstring): ``allow`` (sender IPs, others ``not_allowed``),
+    Bounded intake (:mod:`app.skeleton.intake`): ``allow`` (sender IPs, others ``not_allowed``),
     ``max_datagram_hz`` per sender (``rate``), and assembled frames go through latest-wins
     slots keyed by (sensor, body ids), delivered at most ``max_rate_hz`` per key on ``clock``
     (the receiver's clock for ``received_s`` and the rate limit; the assembly timeouts use

@@ -69,8 +69,8 @@ class _ThreadedSource(_Delivering):
     """A source whose receiving loop, :meth:`_run`, runs in one daemon thread.
 
     It owns :meth:`start` / :meth:`stop` / :attr:`running` (and :meth:`run`, the same loop in
-    the caller's thread) and the safe-run wrapper: whatever
-    escapes :meth:`_run` is logged and counted as ``internal``, never raised. A subclass writes
+    the caller's thread) and the safe-run wrapper: whatever escapes :meth:`_run` is logged and
+    counted as ``internal``, never raised. A subclass writes
     :meth:`_run` (it ends when :attr:`_stop` is set), and where it needs them :meth:`_wake`
     (make a blocked loop see the stop), :meth:`_close` (release the socket, after the thread
     ended) and :meth:`_finished` (run in the thread as it ends).

@@ -75,7 +75,7 @@ def _check_port(port) -> int:
 
 class UdpSource(_ThreadedSource):
     """A daemon thread reading one ``skel/1`` JSON frame per datagram on ``host:port``, through
-    the bounded intake of the module docstring.
+    the bounded intake of :mod:`app.skeleton.intake`.
 
     ``port`` 0 binds a free port; the bound one is ``.port``. Datagrams are read into a
     65536-byte buffer: one that fills it is ``oversized`` (no UDP payload can be that long, so
