@@ -1,7 +1,8 @@
 """Bounded skeleton intake (issue 9, item 5): latest-frame-wins over a real loopback socket,
 sender allow-lists, t order, body size, the accepted counter. No timed assertions: where
-timing matters the source gets an injected clock; the tests of real sockets with threads are
-marked ``realtime``."""
+timing matters the source gets an injected clock, and a UDP source is driven turn by turn in
+the test's thread (:meth:`UdpSource.poll`; a datagram sent over loopback waits in the socket
+when ``sendto`` returns); the tests of real sockets with threads are marked ``realtime``."""
 
 from __future__ import annotations
 
@@ -72,6 +73,11 @@ def _wire(t, **kw) -> bytes:
     return frame_to_bytes(standing_frame(t, **kw))
 
 
+def _turn(src) -> int:
+    """One turn of a source that runs in the test's thread (what waits in its socket)."""
+    return src.poll(0.0)
+
+
 def _send_all(port, datagrams, bind=("127.0.0.1", 0), tx=None):
     """Send from ``tx`` (one sender: one stream), or from a fresh socket bound to ``bind``."""
     own = tx is None
@@ -87,25 +93,25 @@ def _send_all(port, datagrams, bind=("127.0.0.1", 0), tx=None):
 
 
 # ------------------------------------------------------------------ latest-frame-wins
-@pytest.mark.realtime
 def test_a_burst_on_a_real_socket_delivers_only_the_newest_and_counts_the_rest():
     clock, sink, rc = Clock(), Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock, max_datagram_hz=None)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        # 30 frames wait in the socket before the thread starts: one drain batch reads them all
+        # 30 frames wait in the socket: one drain batch reads them all
         _send_all(src.port, [_wire(1.0 + k / 30) for k in range(30)], tx=tx)
-        src.start()
+        assert _turn(src) == 1
         got = sink.take(1)
         assert len(got) == 1 and got[0].t_s == pytest.approx(1.0 + 29 / 30)
-        assert _until(lambda: rc.accepted + rc.total == 30)
+        assert rc.accepted + rc.total == 30
         assert rc.accepted == 1 and rc.count("superseded") == 29 and rc.total == 29
         # the clock does not move: the next frame waits in its slot (the rate limit) ...
         _send_all(src.port, [_wire(3.0)], tx=tx)
-        assert _until(lambda: src.intake.pending == 1)
+        assert _turn(src) == 0 and src.intake.pending == 1
         assert sink.q.empty() and rc.accepted == 1
         # ... until 1/120 s has passed on the receiver's clock
         clock.t += 1.0 / 120.0
+        assert _turn(src) == 1
         got = sink.take(1)
         assert len(got) == 1 and got[0].t_s == 3.0 and rc.accepted == 2
         assert src.datagrams == 31 == rc.accepted + rc.total + src.intake.pending
@@ -115,17 +121,16 @@ def test_a_burst_on_a_real_socket_delivers_only_the_newest_and_counts_the_rest()
         src.stop()
 
 
-@pytest.mark.realtime
 def test_streams_of_different_senders_and_sensors_have_their_own_slot():
     clock, sink, rc = Clock(), Sink(), RejectCounter()
     src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock, max_datagram_hz=None)
     try:
         _send_all(src.port, [_wire(1.0), _wire(2.0), _wire(1.0, sensor="kinect_v2"), _wire(1.5, sensor="kinect_v2")])
         _send_all(src.port, [_wire(5.0)])  # another sender (another port): its own clock, its own slot
-        src.start()
+        assert _turn(src) == 3
         got = sink.take(3)
         assert sorted((f.sensor, f.t_s) for f in got) == [("kinect_v1", 2.0), ("kinect_v1", 5.0), ("kinect_v2", 1.5)]
-        assert _until(lambda: rc.count("superseded") == 2) and rc.accepted == 3
+        assert rc.count("superseded") == 2 and rc.accepted == 3
     finally:
         src.stop()
 
@@ -154,19 +159,18 @@ def test_the_flood_benchmark_reports_every_datagram():
 
 
 # ------------------------------------------------------------------ allow-list
-@pytest.mark.realtime
 def test_allow_list_drops_and_counts_other_senders():
     sink, rc = Sink(), RejectCounter()
     src = make_source("udp:127.0.0.1:0?allow=127.0.0.2", sink, rc, max_rate_hz=None)
     try:
         assert isinstance(src, UdpSource) and repr(src.allow) == "127.0.0.2/32"
-        src.start()
         _send_all(src.port, [_wire(1.0), _wire(2.0)])  # from 127.0.0.1: not allowed
-        assert _until(lambda: rc.count("not_allowed") == 2)
+        assert _turn(src) == 0 and rc.count("not_allowed") == 2
         try:
             _send_all(src.port, [_wire(3.0)], bind=("127.0.0.2", 0))  # Linux routes all of 127/8 to lo
         except OSError:
             pytest.skip("cannot send from 127.0.0.2 here")
+        assert _turn(src) == 1
         got = sink.take(1)
         assert len(got) == 1 and got[0].t_s == 3.0
         assert rc.accepted == 1 and rc.total == 2 and "not in the allow-list" in rc.snapshot().last_message
@@ -210,23 +214,23 @@ def test_osc_allow_list_drops_other_senders():
 
 
 # ------------------------------------------------------------------ t order
-@pytest.mark.realtime
 def test_out_of_order_and_duplicate_t_are_rejected_per_sender_and_sensor():
     sink, rc = Sink(), RejectCounter()
-    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
+    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None, clock=Clock())
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         def send(t, **kw):
             tx.sendto(_wire(t, **kw), ("127.0.0.1", src.port))
 
         send(2.0)
-        assert len(sink.take(1)) == 1
+        assert _turn(src) == 1 and len(sink.take(1)) == 1
         for t in (2.0, 1.0, 1.999):
             send(t)
-        assert _until(lambda: rc.total == 3)
+        assert _turn(src) == 0 and rc.total == 3
         assert rc.count("duplicate_t") == 1 and rc.count("out_of_order") == 2
         send(1.0, sensor="kinect_v2")  # another sensor: its own order
         send(2.5)
+        assert _turn(src) == 2
         got = sink.take(2)
         assert sorted((f.sensor, f.t_s) for f in got) == [("kinect_v1", 2.5), ("kinect_v2", 1.0)]
         assert rc.accepted == 3 and rc.total == 3
@@ -353,10 +357,9 @@ def test_crouching_sitting_and_partially_tracked_people_are_not_rejected():
     assert parse_frame(_frame_of(J * 0.01 + [1.5, 0, 1], state))
 
 
-@pytest.mark.realtime
 def test_body_size_rejects_are_counted_by_the_udp_source():
     sink, rc = Sink(), RejectCounter()
-    src = UdpSource("127.0.0.1", 0, sink, rc).start()
+    src = UdpSource("127.0.0.1", 0, sink, rc, clock=Clock())
     try:
         bad = standing_frame(1.0)
         bad = SkeletonFrame(1.0, "kinect_v1", "mm", "robot", (Body(1, bad.bodies[0].joints, bad.bodies[0].state),))
@@ -365,23 +368,23 @@ def test_body_size_rejects_are_counted_by_the_udp_source():
 
         _send_all(src.port, [json.dumps(data).encode()])
         _send_all(src.port, [_wire(2.0)])  # another sender: the bad frame cannot be superseded by it
+        assert _turn(src) == 1
         got = sink.take(1)
         assert len(got) == 1 and got[0].t_s == 2.0
-        assert _until(lambda: rc.count("body_size") == 1) and rc.accepted == 1
+        assert rc.count("body_size") == 1 and rc.accepted == 1
     finally:
         src.stop()
 
 
 # ------------------------------------------------------------------ accepted counter
-@pytest.mark.realtime
 def test_accepted_counts_every_delivered_frame():
     sink, rc = Sink(), RejectCounter()
-    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
+    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None, clock=Clock())
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for k in range(5):
             tx.sendto(_wire(1.0 + k), ("127.0.0.1", src.port))
-            assert len(sink.take(1)) == 1
+            assert _turn(src) == 1 and len(sink.take(1)) == 1
         assert rc.accepted == 5 == src.frames
     finally:
         tx.close()
@@ -412,7 +415,6 @@ def test_high_volume_drops_do_not_hide_the_last_real_error():
     assert s.by_reason == {"body_size": 1, "superseded": 40} and s.last_message == "a 2 mm person"
 
 
-@pytest.mark.realtime
 def test_datagrams_the_kernel_dropped_are_counted_too():
     """A full socket buffer: the kernel drops datagrams the source never sees; on Linux their
     count is read from /proc/net/udp and counted as 'kernel' rejects."""
@@ -426,8 +428,8 @@ def test_datagrams_the_kernel_dropped_are_counted_too():
         src._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel's minimum: a few datagrams
         n = 200
         _send_all(src.port, [_wire(1.0 + k / 100) for k in range(n)])
-        src.start()
-        assert _until(lambda: src.count_kernel_drops() >= 0 and src.datagrams + src.kernel_drops == n)
+        _turn(src)
+        assert src.count_kernel_drops() > 0 and src.datagrams + src.kernel_drops == n
         assert src.kernel_drops > 0 and rc.count("kernel") == src.kernel_drops
         assert rc.accepted + rc.total + src.intake.pending == n  # every datagram sent accounted for
     finally:

@@ -1,6 +1,8 @@
 """Skeleton sources over real loopback sockets and files: valid frames delivered, garbage
-counted and never fatal. The file source runs in the test's thread on an injected clock; the
-tests of real sockets with threads (and of real-time waits) are marked ``realtime``."""
+counted and never fatal. The file source runs in the test's thread on an injected clock, a UDP
+source turn by turn (:meth:`UdpSource.poll`: a datagram sent over loopback waits in the socket
+when ``sendto`` returns); the tests of real sockets with threads (and of real-time waits) are
+marked ``realtime``."""
 
 from __future__ import annotations
 
@@ -81,18 +83,35 @@ def _same(a: SkeletonFrame, b: SkeletonFrame) -> bool:
 
 
 # ------------------------------------------------------------------------------ UDP
+class Clock:
+    """A hand-driven receiver clock."""
+
+    def __init__(self, t=100.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
 @pytest.fixture
 def udp():
-    rc = RejectCounter()
-    sink = Collector()
-    src = UdpSource("127.0.0.1", 0, sink, rc).start()
+    """A UDP source driven in the test's thread: ``send(data)`` puts a datagram in its socket and
+    gives the source one turn (``clock`` moves a frame period ahead first, so nothing waits for
+    the rate limit)."""
+    rc, sink, clock = RejectCounter(), Collector(), Clock()
+    src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    yield src, sink, rc, (lambda data: tx.sendto(data, ("127.0.0.1", src.port)))
+
+    def send(data):
+        tx.sendto(data, ("127.0.0.1", src.port))
+        clock.t += 1.0
+        src.poll(0.0)
+
+    yield src, sink, rc, send
     tx.close()
     src.stop()
 
 
-@pytest.mark.realtime
 def test_udp_delivers_valid_frames(udp):
     src, sink, rc, send = udp
     assert src.port > 0
@@ -100,12 +119,11 @@ def test_udp_delivers_valid_frames(udp):
     got = []
     for f in frames:  # one at a time (a burst would be latest-frame-wins: see test_intake)
         send(frame_to_bytes(f))
-        got += sink.take(1)
+        got += sink.drain()
     assert len(got) == 5 and all(_same(a, b) for a, b in zip(got, frames))
     assert rc.accepted == 5 and rc.total == 0
 
 
-@pytest.mark.realtime
 def test_udp_garbage_is_counted_and_never_fatal(udp):
     src, sink, rc, send = udp
     bad = {
@@ -136,17 +154,15 @@ def test_udp_garbage_is_counted_and_never_fatal(udp):
     # the source keeps delivering after all that
     good = _frame(t=5.0)
     send(frame_to_bytes(good))
-    got = sink.take(1)
+    got = sink.drain()
     assert len(got) == 1 and _same(got[0], good)
-    assert _until(lambda: rc.total >= sum(expected.values()))
     snap = rc.snapshot()
+    assert snap.rejected == sum(expected.values())
     for reason, n in expected.items():
         assert snap.by_reason.get(reason, 0) == n, (reason, snap.by_reason)
     assert snap.accepted == 1
-    assert src.running
 
 
-@pytest.mark.realtime
 def test_udp_oversized_over_ipv6_loopback():
     """IPv6 carries UDP payloads up to 65527 bytes: one above MAX_DATAGRAM_BYTES (65507) is
     'oversized' (checked before decoding)."""
@@ -156,16 +172,33 @@ def test_udp_oversized_over_ipv6_loopback():
     except OSError:
         pytest.skip("no IPv6 loopback here")
     rc, sink = RejectCounter(), Collector()
-    src = UdpSource("::1", 0, sink, rc).start()
+    src = UdpSource("::1", 0, sink, rc, clock=Clock())
     try:
         try:
             tx.sendto(b"{" + b" " * 65518 + b"}", ("::1", src.port))  # 65520 bytes
         except OSError:
             pytest.skip("IPv6 loopback refuses 65520-byte datagrams")
-        assert _until(lambda: rc.count("oversized") == 1)
+        src.poll(0.0)
+        assert rc.count("oversized") == 1
         good = _frame()
         tx.sendto(frame_to_bytes(good), ("::1", src.port))
-        assert len(sink.take(1)) == 1
+        assert src.poll(0.0) == 1 and len(sink.drain()) == 1
+    finally:
+        tx.close()
+        src.stop()
+
+
+def test_udp_survives_a_failing_sink():
+    rc, sink = RejectCounter(), Collector(fail_first=2)
+    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None, clock=Clock())
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for k in range(3):
+            tx.sendto(frame_to_bytes(_frame(t=float(k))), ("127.0.0.1", src.port))
+            assert src.poll(0.0) == 1 and src.frames == k + 1
+        got = sink.drain()
+        assert len(got) == 1 and got[0].t_s == 2.0
+        assert src.sink_errors == 2 and src.frames == 3
     finally:
         tx.close()
         src.stop()
@@ -173,6 +206,7 @@ def test_udp_oversized_over_ipv6_loopback():
 
 @pytest.mark.realtime
 def test_udp_survives_a_failing_sink_and_stops_quickly():
+    """The same in the source's own thread; stop() returns within ~poll_s."""
     rc, sink = RejectCounter(), Collector(fail_first=2)
     src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None).start()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -113,11 +113,16 @@ class UdpSource(_ThreadedSource):
         self.kernel_drops = 0  # counted as "kernel" rejects when read (Linux; every KERNEL_DROPS_EVERY_S)
         self._drops_lock = threading.Lock()
         self.datagrams = 0
+        self._buf = bytearray(UDP_BUFFER_BYTES)
+        self._view = memoryview(self._buf)
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._sock, selectors.EVENT_READ)
 
     def _where(self) -> str:
         return str(self.port)
 
     def _close(self) -> None:
+        self._sel.close()
         try:
             self._sock.close()
         except OSError:
@@ -128,39 +133,41 @@ class UdpSource(_ThreadedSource):
                 "allow": None if self.allow is None else repr(self.allow), "intake": self.intake.stats()}
 
     def _run(self) -> None:
-        buf = bytearray(UDP_BUFFER_BYTES)
-        view = memoryview(buf)
-        sel = selectors.DefaultSelector()
-        try:
-            sel.register(self._sock, selectors.EVENT_READ)
-        except (OSError, ValueError):
-            return
         next_drops_s = time.monotonic() + KERNEL_DROPS_EVERY_S
         try:
             while not self._stop.is_set():
                 if self._kernel_drops0 is not None and time.monotonic() >= next_drops_s:
                     next_drops_s = time.monotonic() + KERNEL_DROPS_EVERY_S
                     self.count_kernel_drops()
-                timeout = self._poll_s
-                due = self.intake.next_due()
-                if due is not None:
-                    timeout = min(timeout, max(0.0, due - self._clock()))
-                try:
-                    ready = sel.select(timeout)
-                except (OSError, ValueError):
-                    if self._stop.is_set():
-                        break
-                    raise
-                if ready:
-                    self._drain(buf, view)
-                try:
-                    self.intake.deliver_due(self._clock())
-                except Exception as exc:  # noqa: BLE001  (never die on input)
-                    log.exception("udp source: unexpected error delivering a frame")
-                    self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+                self.poll()
         finally:
-            sel.close()
             self.count_kernel_drops()
+
+    def poll(self, timeout_s: float | None = None) -> int:
+        """One turn of the receiving loop: wait up to ``timeout_s`` for datagrams (None:
+        ``poll_s``, cut short when a waiting slot falls due on the clock), read one batch
+        through the checks into the slots, and hand the due slots to the sink; returns how many
+        were delivered. The thread of :meth:`start` runs this until :meth:`stop`; without a
+        thread, the caller drives the source turn by turn (a test, on its own clock)."""
+        if timeout_s is None:
+            timeout_s = self._poll_s
+            due = self.intake.next_due()
+            if due is not None:
+                timeout_s = min(timeout_s, max(0.0, due - self._clock()))
+        try:
+            ready = self._sel.select(timeout_s)
+        except (OSError, ValueError):
+            if self._stop.is_set():
+                return 0
+            raise
+        if ready:
+            self._drain(self._buf, self._view)
+        try:
+            return self.intake.deliver_due(self._clock())
+        except Exception as exc:  # noqa: BLE001  (never die on input)
+            log.exception("udp source: unexpected error delivering a frame")
+            self._reject("internal", f"unexpected {type(exc).__name__}: {exc}")
+            return 0
 
     def count_kernel_drops(self) -> int:
         """Read the kernel's drop count of the socket (datagrams that never reached us because
