@@ -7,8 +7,9 @@ the 12 joint-limit pairs (both sides of 6 joints). One tick = kinematics (pinocc
 distance, risk rows, J, Jdot qd, SVD, the law (22) and the integration step, timed in closed
 loop with ``time.perf_counter_ns``.
 
-Engines: ``numba`` (the loop's default: compiled risk kernel and law), ``numpy`` (the plain
-reference path) and ``coal`` (distances by coal, the rest as numpy).
+Engines (:class:`app.backend.Backend`, passed once to the ControlTick): ``numba`` (the loop's
+default: the fused compiled tick), ``numpy`` (the plain reference path) and ``coal`` (distances by
+coal, the rest as numpy).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from collections import Counter
 
 import numpy as np
 
+from app.backend import Backend
 from app.control.impedance import VICParams, VirtualImpedance
 from app.control.limits import JointLimits
 from app.control.ssm import SSMParams
@@ -44,21 +46,19 @@ def standard_scene(robot: RobotModel):
     return q0, obstacles, task
 
 
-def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, warmup: int = 200,
+def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: float = 5e-5, warmup: int = 200,
               bounded: bool = True) -> dict:
-    """``bounded``: the engine's tick (joint-limit box with prioritised saturation, and SSM);
-    otherwise the paper's law with the uniform acceleration bound."""
+    """``engine``: a Backend or its name. ``bounded``: the engine's tick (joint-limit box with
+    prioritised saturation, and SSM); otherwise the paper's law with the uniform acceleration bound."""
+    backend = Backend.parse(engine)
     robot = RobotModel()
     q, obstacles, task = standard_scene(robot)
-    vic = VirtualImpedance(VICParams(), engine="numpy" if engine != "numba" else "numba")
+    vic = VirtualImpedance(VICParams())
     if bounded:
-        tick = ControlTick(robot, vic, task, RiskParams(), limits=JointLimits.of_robot(robot), ssm=SSMParams())
+        tick = ControlTick(robot, vic, task, RiskParams(), limits=JointLimits.of_robot(robot), ssm=SSMParams(),
+                           backend=backend)
     else:
-        tick = ControlTick(robot, vic, task, RiskParams())
-    tick.risk_space.engine = engine
-    if engine != "numba":
-        task = _numpy_task(task)
-        tick.task = task
+        tick = ControlTick(robot, vic, task, RiskParams(), backend=backend)
     qd = np.zeros(robot.n)
     times = np.empty(ticks, dtype=np.int64)
     rows = Counter()
@@ -83,7 +83,7 @@ def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, war
     samples = max(1, (ticks + 96) // 97)
     med = float(np.median(us))
     return {
-        "engine": engine,
+        "engine": backend.value,
         "mode": "bounded+ssm" if bounded else "paper",
         "ticks": int(ticks),
         "median_us": med,
@@ -95,18 +95,6 @@ def run_bench(engine: str = "numba", ticks: int = 20000, dt_s: float = 5e-5, war
         "pairs": {"cartesian": int(st.d_cart_m.size), "joint_limit": int(st.d_joint_rad.size)},
         "mean_active_rows": {k: v / samples for k, v in sorted(rows.items())},
     }
-
-
-def _numpy_task(task: CartesianImpedance):
-    """The same task on its numpy path (the reference engines time numpy throughout)."""
-
-    class _T:
-        name = task.name
-
-        def terms(self, *a):
-            return task.terms_numpy(*a)
-
-    return _T()
 
 
 def format_report(results: list[dict]) -> str:

@@ -4,6 +4,7 @@ against the plain numpy oracles."""
 import numpy as np
 import pytest
 
+from app.backend import Backend
 from app.control.baselines import TransposeJacobian, VelocityLevel
 from app.control.impedance import VICParams, VirtualImpedance, active_svd, damping_factor
 from app.control.regions import REGIONS, classify
@@ -33,7 +34,7 @@ def robot():
 def _risk_and_task(robot, seed, moving=False, cartesian=True):
     q, qd, _, obs = _scene(robot, seed, moving=moving)
     kin = robot.kinematics(q, qd)
-    risk = RiskSpace(robot, "numpy").evaluate(kin, obs, RiskParams(dbar_C_m=0.6, dbar_self_m=0.4, dbar_J_rad=1.4, obstacle_velocity=moving))
+    risk = RiskSpace(robot, Backend.NUMPY).evaluate(kin, obs, RiskParams(dbar_C_m=0.6, dbar_self_m=0.4, dbar_J_rad=1.4, obstacle_velocity=moving))
     tool = robot.tool_numpy(kin)
     if cartesian:
         task = CartesianImpedance(triangle(tool.x_m + 0.05)).terms_numpy(robot, kin, tool, 0.4, risk.m > 0)
@@ -45,7 +46,7 @@ def _risk_and_task(robot, seed, moving=False, cartesian=True):
 def test_law_22_equals_14_with_19_and_20(robot):
     """qdd_d from the expanded (22) equals P_bar qdd_r + N_bar qdd_o with (19), (20)."""
     p = VICParams(k_r=100, b_r=20, sigma_thre=0.05)
-    vic = VirtualImpedance(p, engine="numpy")
+    vic = VirtualImpedance(p)
     for seed in range(30):
         kin, risk, task, _ = _risk_and_task(robot, seed, moving=seed % 2 == 1)
         out = vic.compute_numpy(risk, kin, task, 1e-3)
@@ -66,7 +67,7 @@ def test_law_22_equals_14_with_19_and_20(robot):
 def test_risk_dynamics_in_S_p_are_the_impedance_16(robot):
     """Psi = I: J qdd_d + drift = -b_r rd_+ - k_r r_+ on range(U) (eq 24), for every m, n."""
     p = VICParams(k_r=100, b_r=20, sigma_thre=1e-9)
-    vic = VirtualImpedance(p, engine="numpy")
+    vic = VirtualImpedance(p)
     checked = 0
     for seed in range(40):
         kin, risk, task, _ = _risk_and_task(robot, seed, moving=seed % 3 == 0)
@@ -85,7 +86,7 @@ def test_risk_dynamics_in_S_p_are_the_impedance_16(robot):
 
 def test_original_dynamics_untouched_in_null_space(robot):
     """N qdd_o has no effect on the risk: J (qdd_d - P qdd_r) = 0 where Psi = I (eq 23)."""
-    vic = VirtualImpedance(VICParams(sigma_thre=1e-9), engine="numpy")
+    vic = VirtualImpedance(VICParams(sigma_thre=1e-9))
     for seed in range(20):
         kin, risk, task, _ = _risk_and_task(robot, seed)
         if risk.m == 0:
@@ -171,15 +172,46 @@ def test_params_are_validated():
         Polygon(np.zeros((1, 3)), 1.0)
 
 
+#: the tunables (app.runtime.params.SPECS) whose range app.ranges.RANGES owns, by the dataclass field
+TUNABLE_RANGES = {"k_r": "k_r", "b_r": "b_r", "sigma_thre": "sigma_thre", "qd_thre_rad_s": "qd_thre_rad_s",
+                  "dbar_C_m": "dbar_C_m", "dbar_self_m": "dbar_self_m", "dbar_J_deg": "dbar_J_rad",
+                  "ssm_reaction_s": "reaction_s", "ssm_uncertainty_m": "uncertainty_m", "ssm_band_m": "band_m"}
+
+
+def test_parameter_ranges_come_from_one_table():
+    """The dataclasses check app.ranges.RANGES; the live (SPECS) range is the table's ``tune``, inside
+    the model's range (``dbar_J`` is tuned in degrees)."""
+    import math
+
+    from app.control.ssm import SSMParams
+    from app.ranges import RANGES
+    from app.runtime.params import SPECS
+
+    for spec_name, name in TUNABLE_RANGES.items():
+        r, spec = RANGES[name], SPECS[spec_name]
+        assert (spec.lo, spec.hi) == r.tune, spec_name
+        lo, hi = (math.radians(v) for v in r.tune) if r.tune_unit == "deg" else r.tune
+        assert r.lo <= lo <= hi <= r.hi, name
+    for cls, names, prefix in ((VICParams, ("k_r", "b_r", "sigma_thre", "qd_thre_rad_s"), ""),
+                               (RiskParams, ("dbar_C_m", "dbar_self_m", "dbar_J_rad"), ""),
+                               (SSMParams, ("reaction_s", "uncertainty_m", "band_m"), "ssm_")):
+        for name in names:
+            r = RANGES[name]
+            cls(**{name: r.lo}), cls(**{name: r.hi})  # both ends are valid
+            for bad in (r.lo - 1e-3 * (1 + abs(r.lo)), r.hi * 1.01 + 1e-9, float("nan"), True):
+                with pytest.raises(ParamError, match=prefix + name):
+                    cls(**{name: bad})
+
+
 # --------------------------------------------------------------- compiled paths == numpy oracles
 @pytest.mark.parametrize("psi_preset", ["linear", "smooth"])
 def test_compiled_law_matches_numpy(robot, psi_preset):
     for a_max in (None, robot.a_max_rad_s2):
         fast = VirtualImpedance(VICParams(sigma_thre=0.05, psi=psi_preset), a_max=a_max)
-        ref = VirtualImpedance(VICParams(sigma_thre=0.05, psi=psi_preset), a_max=a_max, engine="numpy")
+        ref = VirtualImpedance(VICParams(sigma_thre=0.05, psi=psi_preset), a_max=a_max)
         for seed in range(30):
             kin, risk, task, _ = _risk_and_task(robot, seed, moving=seed % 2 == 0)
-            a, b = fast.compute(risk, kin, task, 1e-3), ref.compute(risk, kin, task, 1e-3)
+            a, b = fast.compute(risk, kin, task, 1e-3), ref.compute_numpy(risk, kin, task, 1e-3)
             np.testing.assert_allclose(a.qdd_rad_s2, b.qdd_rad_s2, rtol=1e-10, atol=1e-9)
             np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-12, atol=1e-14)
             assert a.region == b.region and a.saturated == b.saturated
@@ -206,8 +238,7 @@ def test_fused_tick_matches_composed_numpy_tick(robot, task_kind):
         task = JointImpedance(q + 0.05) if task_kind == "joint" else CartesianImpedance(FixedPoint(np.array([0.5, 0.1, 1.0])))
         rp = RiskParams(dbar_C_m=0.5, dbar_self_m=0.2, dbar_J_rad=1.0, obstacle_velocity=True)
         fused = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02)), task, rp)
-        plain = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02), engine="numpy"), task, rp)
-        plain.risk_space.engine = "numpy"
+        plain = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02)), task, rp, backend=Backend.NUMPY)
         assert fused.fused and not plain.fused
         a, b = fused(q, qd, obs, 0.3, 1e-3), plain(q, qd, obs, 0.3, 1e-3)
         np.testing.assert_allclose(a.qdd_rad_s2, b.qdd_rad_s2, rtol=1e-9, atol=1e-9)

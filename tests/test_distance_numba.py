@@ -1,4 +1,4 @@
-"""Tests of app.geometry.distance_numba: the compiled path against the numpy oracle
+"""Tests of app.geometry._kernels: the compiled path against the numpy oracle
 (app.geometry.distance.segment_distances) and against coal.
 
 Tolerances:
@@ -24,7 +24,7 @@ from app.errors import ParamError
 from app.geometry import distance as distance_np
 from app.geometry.coal_reference import coal_capsule_distances
 from app.geometry.distance import SegmentDistances, segment_distances
-from app.geometry.distance_numba import (
+from app.geometry._kernels import (
     segment_distance_pair,
     segment_distances_into,
     segment_distances_numba,

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.control import kernels as K
+from app.backend import Backend
+from app.control import _kernels as K
 from app.control.baselines import TransposeJacobian, VelocityLevel
 from app.control.impedance import VICParams, VirtualImpedance
 from app.control.limits import JointLimits, acceleration_box, brake_command, prioritised_saturation
@@ -146,8 +147,8 @@ def test_fused_tick_with_limits_and_ssm_matches_numpy(robot, limits):
         task = CartesianImpedance(FixedPoint(np.array([0.5, 0.1, 1.0])))
         rp = RiskParams(dbar_C_m=0.5, dbar_self_m=0.2, dbar_J_rad=1.0, obstacle_velocity=True)
         fused = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02)), task, rp, limits=limits, ssm=ssm)
-        plain = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02), engine="numpy"), task, rp, limits=limits, ssm=ssm)
-        plain.risk_space.engine = "numpy"
+        plain = ControlTick(robot, VirtualImpedance(VICParams(sigma_thre=0.02)), task, rp, limits=limits, ssm=ssm,
+                            backend=Backend.NUMPY)
         assert fused.fused and not plain.fused
         a, b = fused(q, qd, obs, 0.3, 1e-3, 0.7), plain(q, qd, obs, 0.3, 1e-3, 0.7)
         np.testing.assert_allclose(a.qdd_rad_s2, b.qdd_rad_s2, rtol=1e-9, atol=1e-9)
@@ -213,7 +214,7 @@ def test_vl_ignores_the_shoulder_sphere_on_the_joint1_axis(robot):
     d_sh = risk.d_cart_m[i_sh]
     assert d_sh < risk.closest_distance_m  # the sphere is the nearest geometry ...
     assert np.linalg.norm(risk.closest_grad_d) > 1e-3  # ... but VL uses the nearest movable pair
-    numpy_risk = RiskSpace(robot, engine="numpy").evaluate(kin, ball, RiskParams())
+    numpy_risk = RiskSpace(robot, Backend.NUMPY).evaluate(kin, ball, RiskParams())
     np.testing.assert_allclose(risk.closest_grad_d, numpy_risk.closest_grad_d, atol=1e-12)
     vl = VelocityLevel()
     task = CartesianImpedance(FixedPoint(robot.tool(kin).x_m)).terms(robot, kin, robot.tool(kin), 0.0)
@@ -252,7 +253,7 @@ def test_rows_with_zero_jacobian_do_not_switch_the_orientation_rows(robot):
     """A person next to the pedestal (no joint can change that distance) leaves the task as it is."""
     kin = robot.kinematics(robot.q_home_rad, np.zeros(6))
     ball = ObstacleCapsules.spheres([[0.2, 0.0, 0.3]], 0.05)  # 7 cm from the pedestal
-    risk = RiskSpace(robot, engine="numpy").evaluate(kin, ball, RiskParams())
+    risk = RiskSpace(robot, Backend.NUMPY).evaluate(kin, ball, RiskParams())
     assert risk.m > 0 and np.allclose(risk.J_r[risk.kind == 0], 0.0)
     assert orientation_weight(risk) == 1.0
     assert K.orientation_weight(risk.r, risk.J_r) == 1.0

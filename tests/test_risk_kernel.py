@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from app.backend import Backend
 from app.risk.space import RiskParams, RiskSpace
 from app.robot.model import RobotModel
 from tests.test_risk import _scene
@@ -18,7 +19,7 @@ def robot():
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("phi_preset", ["paper", "cubic"])
 def test_numba_kernel_matches_numpy_oracle(robot, moving, phi_preset):
-    fast, ref = RiskSpace(robot, "numba"), RiskSpace(robot, "numpy")
+    fast, ref = RiskSpace(robot, Backend.NUMBA), RiskSpace(robot, Backend.NUMPY)
     params = RiskParams(dbar_C_m=0.6, dbar_self_m=0.4, dbar_J_rad=1.4, phi=phi_preset, obstacle_velocity=moving)
     rows = 0
     for seed in range(60):
@@ -34,7 +35,7 @@ def test_numba_kernel_matches_numpy_oracle(robot, moving, phi_preset):
 
 
 def test_coal_engine_matches(robot):
-    ref, co = RiskSpace(robot, "numpy"), RiskSpace(robot, "coal")
+    ref, co = RiskSpace(robot, Backend.NUMPY), RiskSpace(robot, Backend.COAL)
     params = RiskParams(dbar_C_m=0.6, dbar_self_m=0.4, dbar_J_rad=1.4)
     for seed in range(20):
         q, qd, _, obs = _scene(robot, seed)
@@ -46,7 +47,7 @@ def test_coal_engine_matches(robot):
         np.testing.assert_allclose(a.drift, b.drift, rtol=1e-6, atol=1e-6)
 
 
-def test_no_obstacles_and_unknown_engine(robot):
+def test_no_obstacles_and_unknown_backend(robot):
     from app.errors import ParamError
     from app.geometry.capsules import ObstacleCapsules
 
@@ -54,4 +55,26 @@ def test_no_obstacles_and_unknown_engine(robot):
     st = rs.evaluate(robot.kinematics(robot.q_home_rad, np.zeros(6)), ObstacleCapsules.empty(), RiskParams())
     assert st.m == 0 and st.min_obstacle_distance_m == np.inf
     with pytest.raises(ParamError, match="numba, numpy, coal"):
-        RiskSpace(robot, "gpu")
+        Backend.parse("gpu")
+    assert Backend.parse("numpy") is Backend.NUMPY
+    with pytest.raises(ParamError, match="backend"):  # classes take the enum, not a string
+        RiskSpace(robot, "numpy")
+
+
+def test_numba_cache_key_finds_every_kernel_and_the_constants_it_imports():
+    """app._numba_cache hashes each ``**/_kernels.py`` (found by glob) and the oracle modules whose
+    constants they freeze; compiled code lives only in ``_kernels.py`` files."""
+    import re
+
+    from app._numba_cache import ROOT, kernel_sources
+
+    found = {str(p.relative_to(ROOT)) for p in kernel_sources()}
+    kernels = {str(p.relative_to(ROOT)) for p in ROOT.rglob("_kernels.py")}
+    assert kernels >= {"geometry/_kernels.py", "risk/_kernels.py", "control/_kernels.py", "robot/_kernels.py",
+                       "sim/_kernels.py"}
+    assert kernels <= found
+    assert {"geometry/distance.py", "risk/shaping.py", "risk/space.py", "control/impedance.py", "control/tasks.py",
+            "control/limits.py", "control/regions.py"} <= found
+    for p in ROOT.rglob("*.py"):
+        if p.name != "_kernels.py":
+            assert not re.search(r"^[ \t]*@njit", p.read_text(), re.M), f"{p}: compiled code belongs in a _kernels.py"

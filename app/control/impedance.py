@@ -35,11 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.control.limits import NO_SATURATION, Saturation, prioritised_saturation
+from app import ranges
+from app.control.limits import BIND_NAMES, NO_SATURATION, Saturation, prioritised_saturation
 from app.control.regions import REGIONS, classify
 from app.control.safety import bound_acceleration
 from app.errors import ParamError
-from app.risk.shaping import PSI_PRESETS, psi
+from app.risk.shaping import PSI_CODES, PSI_PRESETS, psi
 
 SIGMA_FLOOR = 1e-12
 _NO_LIMIT = np.ones(0)
@@ -57,15 +58,7 @@ class VICParams:
     qd_thre_rad_s: float = 10.0
 
     def __post_init__(self):
-        for name, lo, hi in (
-            ("k_r", 1e-6, 1e9),
-            ("b_r", 1e-6, 1e6),
-            ("sigma_thre", 1e-9, 10.0),
-            ("qd_thre_rad_s", 1e-3, 1e4),
-        ):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and lo <= v <= hi):
-                raise ParamError(name, f"must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        ranges.check(self, ("k_r", "b_r", "sigma_thre", "qd_thre_rad_s"))  # app.ranges.RANGES
         if self.psi not in PSI_PRESETS:
             raise ParamError("psi", f"unknown preset {self.psi!r}; choose one of {', '.join(PSI_PRESETS)}")
 
@@ -114,23 +107,19 @@ def damping_factor(qd: np.ndarray, qd_thre: float, b_r: float, dt_s: float) -> f
 
 
 class VirtualImpedance:
-    """Eqs (14)-(22): ``compute(risk, qd, qdd_o) -> ControlOutput``."""
+    """Eqs (14)-(22): ``compute(risk, kin, task, dt_s) -> ControlOutput`` (compiled,
+    app.control._kernels.vic_law) and :meth:`compute_numpy` (its oracle). Which one a tick uses is
+    its backend's choice (:class:`app.control.tick.ControlTick`)."""
 
     name = "vic"
 
-    def __init__(self, params: VICParams | None = None, a_max: np.ndarray | None = None, engine: str = "numba",
-                 limits=None):
-        if engine not in ("numba", "numpy"):
-            raise ParamError("engine", f"unknown engine {engine!r}; choose one of numba, numpy")
+    def __init__(self, params: VICParams | None = None, a_max: np.ndarray | None = None, limits=None):
         self.params = params or VICParams()
         self.a_max = a_max
         self.limits = limits  # JointLimits: prioritised saturation (app.control.limits)
-        self.engine = engine
 
     def compute(self, risk, kin, task, dt_s: float) -> ControlOutput:
-        if self.engine == "numpy":
-            return self.compute_numpy(risk, kin, task, dt_s)
-        from app.control.kernels import PSI_CODES, acceleration_box, vic_law
+        from app.control._kernels import acceleration_box, vic_law
 
         p = self.params
         use = self.a_max is not None
@@ -141,12 +130,13 @@ class VirtualImpedance:
         else:
             lo = hi = _NO_LIMIT
             blo = bhi = _NO_CODES
-        qdd, sigma, Psi, b_f, sat, region, info = vic_law(
+        law = vic_law(
             risk.J, risk.r_plus, risk.drift, risk.w, kin.qd, task.qdd_o,
             float(p.k_r), float(p.b_r), float(p.sigma_thre), PSI_CODES[p.psi], float(p.qd_thre_rad_s), float(dt_s),
             self.a_max if use else _NO_LIMIT, use, lo, hi, blo, bhi, lim is not None,
         )
-        return ControlOutput(qdd, REGIONS[region], sigma, Psi, b_f, sat, saturation=saturation_of(info))
+        return ControlOutput(law.qdd, REGIONS[law.region], law.sigma, law.psi, law.b_f, law.saturated,
+                             saturation=saturation_of(law.satinfo))
 
     def compute_numpy(self, risk, kin, task, dt_s: float) -> ControlOutput:
         """The law as written in the paper, in numpy: the oracle of the compiled path."""
@@ -178,8 +168,6 @@ _NO_CODES = np.zeros(0, np.int64)
 
 def saturation_of(info) -> Saturation:
     """The compiled kernels' ``(task scale, avoidance scale, joint, bound code)`` as a Saturation."""
-    from app.control.limits import BIND_NAMES
-
     if info[0] >= 1.0 and info[1] >= 1.0:
         return NO_SATURATION
     return Saturation(float(info[0]), float(info[1]), int(info[2]), BIND_NAMES[int(info[3])])

@@ -35,7 +35,7 @@ avoidance, as in SNS's task scaling:
    ``t ∈ [0, 1]`` inside the box (``c`` always is).
 
 ``Saturation`` says what was cut, by how much, and which joint and which limit bound it. The
-compiled twin is :func:`app.control.kernels.prioritised_saturation`.
+compiled twin is :func:`app.control._kernels.prioritised_saturation`.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ scaled by ``ssm_scale = clip(margin / band_m, 0, 1)`` (the reference trajectory'
 at that rate; app.control.trajectory.scaled_reference), so as a person closes in the task slows
 and, at ``S_p``, stops — the protective stop of §5.5.4 — while the avoidance (which is not
 scaled) keeps the arm away with the headroom the slower task left it. The compiled twin is
-:func:`app.control.kernels.ssm_margin`.
+:func:`app.control._kernels.ssm_margin`.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app import ranges
 from app.errors import ParamError
 
 ISO_HUMAN_SPEED_M_S = 1.6  # ISO 13855 walking speed, ISO/TS 15066 §5.5.4.2.3 when v_h is not measured
@@ -48,10 +49,7 @@ class SSMParams:
     human_speed: str = "measured"
 
     def __post_init__(self):
-        for name, lo, hi in (("reaction_s", 0.0, 2.0), ("uncertainty_m", 0.0, 1.0), ("band_m", 1e-3, 2.0)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and lo <= v <= hi):
-                raise ParamError(f"ssm_{name}", f"must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        ranges.check(self, ("reaction_s", "uncertainty_m", "band_m"), prefix="ssm_")  # app.ranges.RANGES
         if self.human_speed not in HUMAN_SPEEDS:
             raise ParamError("ssm_human_speed", f"must be one of {', '.join(HUMAN_SPEEDS)}, got {self.human_speed!r}")
 

@@ -35,6 +35,9 @@ class TaskTerms:
     tracking_error_m: float
 
 
+#: the tasks' codes in the fused compiled tick (``kernel_args()[0]``; app.control._kernels)
+TASK_JOINT, TASK_CARTESIAN = 0, 1
+
 #: the risk over which the orientation rows fade out (r = 0.1: 2.5 cm inside a 25 cm buffer)
 ORIENTATION_FADE_R = 0.1
 
@@ -42,7 +45,7 @@ ORIENTATION_FADE_R = 0.1
 def orientation_weight(risk) -> float:
     """``beta = 1 - clip(max r_i / ORIENTATION_FADE_R, 0, 1)`` over the active rows whose J_r row is not zero: 1 at
     the activation boundary (r = 0), so qdd_o is continuous in the risk (compiled twin:
-    app.control.kernels.orientation_weight)."""
+    app.control._kernels.orientation_weight)."""
     if risk is None or risk.m == 0:
         return 1.0
     live = np.any(risk.J_r != 0.0, axis=1)
@@ -83,7 +86,7 @@ class JointImpedance:
 
     def kernel_args(self, t_s: float, speed_scale: float = 1.0):
         """(task code, gains, q_ref, reference) for the fused compiled tick."""
-        return 0, self._gains, self.q_ref_rad, None
+        return TASK_JOINT, self._gains, self.q_ref_rad, None
 
     def terms(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
         qdd = -self.K_q * (kin.q - self.q_ref_rad) - self.B_q * kin.qd
@@ -110,12 +113,12 @@ class CartesianImpedance:
         return replace(self, **kw)
 
     def kernel_args(self, t_s: float, speed_scale: float = 1.0):
-        return 1, self._gains, None, scaled_reference(self.trajectory, t_s, speed_scale)
+        return TASK_CARTESIAN, self._gains, None, scaled_reference(self.trajectory, t_s, speed_scale)
 
     def terms(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
-        """qdd_o (compiled, app.control.kernels.cartesian_task; :meth:`terms_numpy` is the oracle).
+        """qdd_o (compiled, app.control._kernels.cartesian_task; :meth:`terms_numpy` is the oracle).
         ``t_s`` is the task's phase and ``speed_scale`` the rate at which it advances (SSM)."""
-        from app.control.kernels import cartesian_task
+        from app.control._kernels import cartesian_task
 
         ref = scaled_reference(self.trajectory, t_s, speed_scale)
         qdd, xd = cartesian_task(

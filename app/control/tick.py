@@ -11,11 +11,13 @@ tick: it answers with the safe hold (bounded braking, app.control.safety) and na
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
-from app.control.fast_tick import fused_vic_tick
+from app.backend import Backend, require
+from app.control._kernels import FusedTick, fused_vic_tick
 from app.control.impedance import ControlOutput, VirtualImpedance, saturation_of
-from app.control.kernels import PSI_CODES
 from app.control.limits import JointLimits, brake_command
 from app.control.ssm import ISO_HUMAN_SPEED_M_S, SSMParams, SSMState, ssm_margin
 from app.control.regions import REGIONS
@@ -24,7 +26,8 @@ from app.control.trajectory import FixedPoint
 from app.control.safety import hold_command
 from app.errors import NonFiniteError
 from app.geometry.capsules import ObstacleCapsules
-from app.risk.kernel import PHI_CODES
+from app.risk._kernels import RiskRows
+from app.risk.shaping import PHI_CODES, PSI_CODES
 from app.risk.space import MIN_CENTRE_DIST_M, RiskParams, RiskSpace, RiskState, check_state_finite
 from app.robot.model import ToolState
 
@@ -47,19 +50,18 @@ class TickResult:
         raw, self._raw = self._raw, None
         if raw is None:
             return
-        qdd, region, (sigma, psi, b_f, sat), rk, tool, qdd_o, xd, ref, t_s, satinfo = raw
-        (_, pair, kind, r, r_plus, dphi, J_r, Jm, drift, w, rpd, x_r, x_o, d_c, d_j, min_obs, min_self, grad, closest) = rk
-        self._risk = RiskState(pair, kind, r, r_plus, dphi, J_r, Jm, drift, w, rpd, x_r, x_o, d_c, d_j,
-                               float(min_obs), float(min_self), grad, float(closest))
-        self._tool = ToolState(*tool)
+        f, ref, t_s = raw  # f: FusedTick
+        self._risk = RiskState.of_rows(RiskRows._make(f.risk))
+        self._tool = ToolState(*f.tool)
         x = self._tool.x_m
         if ref is None:
             ref, err = FixedPoint(x).at(t_s), 0.0
         else:
             e = x - ref.x_m
             err = float(np.sqrt(e @ e))
-        self._task = TaskTerms(qdd_o, x, xd, ref, self._tool.J_x[:3], err)
-        self._out = ControlOutput(qdd, REGIONS[region], sigma, psi, b_f, sat, saturation=saturation_of(satinfo))
+        self._task = TaskTerms(f.qdd_o, x, f.xd, ref, self._tool.J_x[:3], err)
+        self._out = ControlOutput(f.qdd, REGIONS[f.region], f.sigma, f.psi, f.b_f, f.saturated,
+                                  saturation=saturation_of(f.satinfo))
 
     @property
     def fault(self) -> str | None:
@@ -70,13 +72,14 @@ class TickResult:
         """``(min obstacle distance, min self distance, ||r_+||, tracking error)`` without building
         the full objects (the loop calls this every tick for the report)."""
         if self._raw is not None:
-            _, _, _, rk, tool, _, _, ref, _, _ = self._raw
-            rp = rk[4]
+            f, ref, _ = self._raw
+            rk = f.risk
+            rp = rk[_RISK_R_PLUS]
             err = 0.0
             if ref is not None:
-                e = tool[0] - ref.x_m
+                e = f.tool[_TOOL_X] - ref.x_m
                 err = float(np.sqrt(e @ e))
-            return float(rk[15]), float(rk[16]), float(np.sqrt(rp @ rp)), err
+            return float(rk[_RISK_MIN_OBS]), float(rk[_RISK_MIN_SELF]), float(np.sqrt(rp @ rp)), err
         risk = self._risk
         if risk is None:
             return float("nan"), float("nan"), float("nan"), float("nan")
@@ -114,12 +117,18 @@ class ControlTick:
     box, the task cut before the avoidance (the engine's mode). Without it, ``a_max`` bounds the
     acceleration uniformly (the paper's simulations). ``ssm`` (:class:`SSMParams`, needs
     ``limits``): the result carries the ISO/TS 15066 margin and the task speed scale. ``t_s`` is
-    the task's phase (the engine advances it by ``speed_scale dt`` per tick)."""
+    the task's phase (the engine advances it by ``speed_scale dt`` per tick).
+
+    ``backend`` (:class:`app.backend.Backend`) chooses every part's implementation, once: NUMBA
+    (the fused compiled tick where it applies, else the compiled risk space and law), NUMPY (the
+    oracles: numpy risk space, ``compute_numpy`` of the law, ``terms_numpy`` of the task) or COAL
+    (NUMPY with coal's distances)."""
 
     def __init__(self, robot, controller, task, risk_params: RiskParams | None = None, a_max="robot",
-                 limits: JointLimits | None = None, ssm: SSMParams | None = None):
+                 limits: JointLimits | None = None, ssm: SSMParams | None = None, backend: Backend = Backend.NUMBA):
         self.robot = robot
-        self.risk_space = RiskSpace(robot)
+        self.backend = require(backend)
+        self.risk_space = RiskSpace(robot, self.backend)
         self.controller = controller
         self.task = task
         self.risk_params = risk_params or RiskParams()
@@ -136,10 +145,9 @@ class ControlTick:
 
     @property
     def fused(self) -> bool:
-        """True when the whole tick runs as one compiled call (VIC, numba engines, a kernel task)."""
-        c = self.controller
+        """True when the whole tick runs as one compiled call (VIC, the NUMBA backend, a kernel task)."""
         return (
-            isinstance(c, VirtualImpedance) and c.engine == "numba" and self.risk_space.engine == "numba"
+            self.backend is Backend.NUMBA and isinstance(self.controller, VirtualImpedance)
             and hasattr(self.task, "kernel_args")
         )
 
@@ -153,9 +161,12 @@ class ControlTick:
                 return self._fused(q, qd, obstacles, t_s, dt_s, speed_scale)
             kin = self.robot.kinematics(q, qd)
             risk = self.risk_space.evaluate(kin, obstacles, self.risk_params)
-            tool = self.robot.tool(kin)
-            task = self.task.terms(self.robot, kin, tool, t_s, orientation_weight(risk), speed_scale)
-            out = self.controller.compute(risk, kin, task, dt_s)
+            compiled = self.backend is Backend.NUMBA
+            tool = self.robot.tool(kin) if compiled else self.robot.tool_numpy(kin)
+            terms = self.task.terms if compiled else getattr(self.task, "terms_numpy", self.task.terms)
+            task = terms(self.robot, kin, tool, t_s, orientation_weight(risk), speed_scale)
+            law = self.controller.compute if compiled else getattr(self.controller, "compute_numpy", self.controller.compute)
+            out = law(risk, kin, task, dt_s)
             if not np.isfinite(out.qdd_rad_s2 @ out.qdd_rad_s2):
                 raise NonFiniteError("controller produced a non-finite acceleration")
             ssm = None
@@ -188,7 +199,7 @@ class ControlTick:
         lim, ssm = self.limits, self.ssm
         box = lim is not None
         H, J, dJ = robot.pinocchio_terms(q, qd)
-        qdd, region, law, rk, tool, qdd_o, xd, satinfo, ssm_out = fused_vic_tick(
+        f = FusedTick._make(fused_vic_tick(
             H, J, dJ, q, qd, robot.p_last_tool_m, robot.R_last_tool,
             caps.link, caps.a_link_m, caps.b_link_m, caps.radius_m, self.risk_space._support,
             obstacles.a_m, obstacles.b_m, obstacles.radius_m,
@@ -203,11 +214,12 @@ class ControlTick:
             lim.q_min_rad if box else _NO_LIMIT, lim.q_max_rad if box else _NO_LIMIT,
             lim.v_max_rad_s if box else _NO_LIMIT, lim.a_max_rad_s2 if box else _NO_LIMIT, box,
             ssm is not None, *(_ssm_args(ssm) if ssm is not None else _NO_SSM_ARGS),
-        )
+        ))
+        qdd = f.qdd
         if not np.isfinite(qdd @ qdd):
             return self._hold(q, qd, dt_s, "controller produced a non-finite acceleration")
-        return TickResult(qdd, region=REGIONS[region], raw=(qdd, region, law, rk, tool, qdd_o, xd, ref, t_s, satinfo),
-                          ssm=SSMState(*ssm_out) if ssm is not None else None, saturated=law[3])
+        return TickResult(qdd, region=REGIONS[f.region], raw=(f, ref, t_s),
+                          ssm=SSMState(*f.ssm) if ssm is not None else None, saturated=f.saturated)
 
 
 def _ssm_args(ssm: SSMParams) -> tuple:
@@ -216,6 +228,11 @@ def _ssm_args(ssm: SSMParams) -> tuple:
 
 
 _NO_SSM_ARGS = (0.0, 0.0, 1.0, 0.0)
+# fields the loop reads every tick from the fused tick's plain tuples, by name (no NamedTuple per tick)
+_RISK_R_PLUS = RiskRows._fields.index("r_plus")
+_RISK_MIN_OBS = RiskRows._fields.index("min_obstacle_distance_m")
+_RISK_MIN_SELF = RiskRows._fields.index("min_self_distance_m")
+_TOOL_X = [f.name for f in fields(ToolState)].index("x_m")
 _NO_SSM = SSMState(float("inf"), 1.0, -1)
 _HOLD_SSM = SSMState(float("inf"), 0.0, -1)  # a fault holds the task too
 _Z3 = np.zeros(3)

@@ -25,6 +25,9 @@ from app.errors import ParamError
 
 PHI_PRESETS = ("paper", "cubic")
 PSI_PRESETS = ("linear", "smooth")
+#: the presets' codes in the compiled kernels (app.risk._kernels, app.control._kernels)
+PHI_CODES = {name: i for i, name in enumerate(PHI_PRESETS)}
+PSI_CODES = {name: i for i, name in enumerate(PSI_PRESETS)}
 
 
 def phi(r: np.ndarray, preset: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -50,11 +50,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app import ranges
+from app.backend import Backend, require
 from app.errors import NonFiniteError, ParamError
 from app.geometry.capsules import ObstacleCapsules
 from app.geometry.distance import segment_distances
 from app.geometry.vec import cross, rowdot
-from app.risk.shaping import PHI_PRESETS, phi
+from app.risk.shaping import PHI_CODES, PHI_PRESETS, phi
 
 KIND_OBSTACLE, KIND_SELF, KIND_JOINT_LOWER, KIND_JOINT_UPPER = 0, 1, 2, 3
 KIND_NAMES = ("obstacle", "self", "joint_lower", "joint_upper")
@@ -73,10 +75,7 @@ class RiskParams:
     obstacle_velocity: bool = False
 
     def __post_init__(self):
-        for name, lo, hi in (("dbar_C_m", 1e-3, 2.0), ("dbar_self_m", 1e-3, 0.5), ("dbar_J_rad", 1e-3, 1.5)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and lo <= v <= hi):
-                raise ParamError(name, f"must be a number in [{lo}, {hi}], got {v!r}")
+        ranges.check(self, ("dbar_C_m", "dbar_self_m", "dbar_J_rad"))  # app.ranges.RANGES
         if self.phi not in PHI_PRESETS:
             raise ParamError("phi", f"unknown preset {self.phi!r}; choose one of {', '.join(PHI_PRESETS)}")
         if not isinstance(self.obstacle_velocity, bool):
@@ -115,22 +114,27 @@ class RiskState:
     def r_plus_norm(self) -> float:
         return float(np.sqrt(self.r_plus @ self.r_plus)) if self.m else 0.0
 
-
-ENGINES = ("numba", "numpy", "coal")
+    @classmethod
+    def of_rows(cls, rows) -> "RiskState":
+        """From the compiled kernel's :class:`~app.risk._kernels.RiskRows` (same field names, plus ``m``)."""
+        f = rows._asdict()
+        del f["m"]
+        for k in ("min_obstacle_distance_m", "min_self_distance_m", "closest_distance_m"):
+            f[k] = float(f[k])
+        return cls(**f)
 
 
 class RiskSpace:
     """Enumerates C = C_c u C_j for the robot and an obstacle set and evaluates eqs 3-11.
 
-    ``engine``: ``numba`` (compiled fused kernel, the control loop's default), ``numpy`` (the
-    vectorised reference implementation below, the test oracle) or ``coal`` (the numpy path
-    with coal computing the distances; benchmarks only).
+    ``backend`` (:class:`app.backend.Backend`): ``NUMBA`` (compiled fused kernel,
+    app.risk._kernels, the control loop's default), ``NUMPY`` (the vectorised reference
+    implementation below, the test oracle) or ``COAL`` (the numpy path with coal computing the
+    distances; benchmarks only).
     """
 
-    def __init__(self, robot, engine: str = "numba"):
-        if engine not in ENGINES:
-            raise ParamError("engine", f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
-        self.engine = engine
+    def __init__(self, robot, backend: Backend = Backend.NUMBA):
+        self.backend = require(backend)
         self.robot = robot
         caps = robot.capsules
         self.n = robot.n
@@ -151,20 +155,20 @@ class RiskSpace:
 
     def evaluate(self, kin, obstacles: ObstacleCapsules, params: RiskParams) -> RiskState:
         """All pairs' distances and the active rows' r, r_+, J, drift and w at ``kin``."""
-        if self.engine == "numba":
+        if self.backend is Backend.NUMBA:
             return self._evaluate_numba(kin, obstacles, params)
-        if self.engine == "coal":
+        if self.backend is Backend.COAL:
             from app.geometry.coal_reference import coal_segment_distances
 
             return self._evaluate_numpy(kin, obstacles, params, coal_segment_distances)
         return self._evaluate_numpy(kin, obstacles, params, segment_distances)
 
     def _evaluate_numba(self, kin, obstacles: ObstacleCapsules, params: RiskParams) -> RiskState:
-        from app.risk.kernel import PHI_CODES, risk_kernel
+        from app.risk._kernels import risk_kernel
 
         robot, caps = self.robot, self.robot.capsules
         tab = self.table(obstacles.count)
-        (m, pair, kind, r, r_plus, dphi, J_r, J, drift, w, rpd, x_r, x_o, d_c, d_j, min_obs, min_self, grad, closest) = risk_kernel(
+        rows = risk_kernel(
             caps.link, caps.a_link_m, caps.b_link_m, caps.radius_m,
             kin.R_world_link, kin.p_world_link,
             obstacles.a_m, obstacles.b_m, obstacles.radius_m,
@@ -175,7 +179,7 @@ class RiskSpace:
             float(params.dbar_C_m), float(params.dbar_self_m), float(params.dbar_J_rad),
             PHI_CODES[params.phi], bool(params.obstacle_velocity), MIN_CENTRE_DIST_M,
         )
-        return RiskState(pair, kind, r, r_plus, dphi, J_r, J, drift, w, rpd, x_r, x_o, d_c, d_j, float(min_obs), float(min_self), grad, float(closest))
+        return RiskState.of_rows(rows)
 
     def _evaluate_numpy(self, kin, obstacles: ObstacleCapsules, params: RiskParams, distance_fn) -> RiskState:
         robot, n = self.robot, self.n

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from numba import njit
 
 from app.errors import ConfigError
 from app.geometry.vec import cross
+from app.robot._kernels import link_kernel, tool_kernel
 from app.robot.dh import DESCRIPTION_DIR, DHTable, load_dh
 
 URDF_FILE = DESCRIPTION_DIR / "ntu_arm.urdf"
@@ -122,7 +122,7 @@ class RobotModel:
     def kinematics(self, q: np.ndarray, qd: np.ndarray) -> Kinematics:
         """FK, ``J_world``, ``dJ_world`` and per-link twists/drifts at (q, qd)."""
         H, J_pin, dJ_pin = self.pinocchio_terms(q, qd)  # oMi[0] is the universe (identity)
-        R, p, J, dJ, V, A = _link_kernel(H, J_pin, dJ_pin, qd)
+        R, p, J, dJ, V, A = link_kernel(H, J_pin, dJ_pin, qd)
         return Kinematics(q, qd, R, p, J, dJ, V, A)
 
     def capsules_world(self, kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +137,7 @@ class RobotModel:
     def tool(self, kin: Kinematics) -> "ToolState":
         """Tool point position, rotation, 6 x n WORLD-aligned Jacobian at the tool point and drift
         (compiled; :meth:`tool_numpy` is the same in numpy and the test oracle)."""
-        return ToolState(*_tool_kernel(kin.R_world_link[self.n], kin.p_world_link[self.n], self.p_last_tool_m,
+        return ToolState(*tool_kernel(kin.R_world_link[self.n], kin.p_world_link[self.n], self.p_last_tool_m,
                                        self.R_last_tool, kin.J_world, kin.V_world_link[self.n], kin.A_world_link[self.n]))
 
     def tool_numpy(self, kin: Kinematics) -> "ToolState":
@@ -184,45 +184,6 @@ class ToolState:
     omega_rad_s: np.ndarray  # (3,)
     a_drift_m_s2: np.ndarray  # (3,) dJ_lin qd at the tool point
     alpha_drift_rad_s2: np.ndarray  # (3,)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _link_kernel(H, J_in, dJ_in, qd):
-    """Split the placements and accumulate the link twists: V_i = sum_{k<i} J[:, k] qd_k (serial chain)."""
-    L = H.shape[0]
-    n = qd.shape[0]
-    R = np.ascontiguousarray(H[:, :3, :3])
-    p = np.ascontiguousarray(H[:, :3, 3])
-    J = np.ascontiguousarray(J_in)
-    dJ = np.ascontiguousarray(dJ_in)
-    V = np.zeros((L, 6))
-    A = np.zeros((L, 6))
-    for i in range(1, L):
-        for r in range(6):
-            V[i, r] = V[i - 1, r] + J[r, i - 1] * qd[i - 1]
-            A[i, r] = A[i - 1, r] + dJ[r, i - 1] * qd[i - 1]
-    return R, p, J, dJ, V, A
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _tool_kernel(R6, p6, p_local, R_local, J, V, A):
-    x = R6 @ p_local + p6
-    n = J.shape[1]
-    Jx = np.empty((6, n))
-    for k in range(n):
-        # J_lin - x cross J_ang
-        Jx[0, k] = J[0, k] - (x[1] * J[5, k] - x[2] * J[4, k])
-        Jx[1, k] = J[1, k] - (x[2] * J[3, k] - x[0] * J[5, k])
-        Jx[2, k] = J[2, k] - (x[0] * J[4, k] - x[1] * J[3, k])
-        Jx[3, k] = J[3, k]
-        Jx[4, k] = J[4, k]
-        Jx[5, k] = J[5, k]
-    w = V[3:].copy()
-    v = V[:3] + np.array([w[1] * x[2] - w[2] * x[1], w[2] * x[0] - w[0] * x[2], w[0] * x[1] - w[1] * x[0]])
-    al = A[3:].copy()
-    a = (A[:3] + np.array([al[1] * x[2] - al[2] * x[1], al[2] * x[0] - al[0] * x[2], al[0] * x[1] - al[1] * x[0]])
-         + np.array([w[1] * v[2] - w[2] * v[1], w[2] * v[0] - w[0] * v[2], w[0] * v[1] - w[1] * v[0]]))
-    return x, R6 @ R_local, Jx, v, w, a, al
 
 
 def _load_capsules(model: pin.Model, capsule_file: Path, srdf_file: Path) -> RobotCapsules:

@@ -57,10 +57,10 @@ from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
-from numba import njit
 
 from app.errors import ConfigError
-from app.geometry.distance_numba import segment_distance_pair, segment_distances_numba
+from app.geometry._kernels import segment_distances_numba
+from app.sim._kernels import min_distance_kernel
 from app.skeleton.frame import NOT_TRACKED
 from app.skeleton.joints import DEFAULT_RADII_M, SENSOR_MAPS
 
@@ -133,32 +133,6 @@ def _pair_min(ca, cb, cr, pa, pb, pr):
     res = segment_distances_numba(np.repeat(ca, P, axis=0), np.repeat(cb, P, axis=0), np.repeat(cr, P),
                                   np.tile(pa, (C, 1)), np.tile(pb, (C, 1)), np.tile(pr, C))
     return res.d_m.reshape(C, P)
-
-
-@njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
-def _min_dist_kernel(ua, ub, ur, pa, pb, pr, cap, out):
-    """out[u] = min(cap, min over p of the surface distance of capsule u to capsule p), with a
-    bounding-sphere early-out (exact wherever the result is below ``cap``)."""
-    U, P = ua.shape[0], pa.shape[0]
-    for u in range(U):
-        cx = 0.5 * (ua[u, 0] + ub[u, 0])
-        cy = 0.5 * (ua[u, 1] + ub[u, 1])
-        cz = 0.5 * (ua[u, 2] + ub[u, 2])
-        hu = 0.5 * ((ub[u, 0] - ua[u, 0]) ** 2 + (ub[u, 1] - ua[u, 1]) ** 2 + (ub[u, 2] - ua[u, 2]) ** 2) ** 0.5 + ur[u]
-        best = cap
-        for p in range(P):
-            qx = 0.5 * (pa[p, 0] + pb[p, 0])
-            qy = 0.5 * (pa[p, 1] + pb[p, 1])
-            qz = 0.5 * (pa[p, 2] + pb[p, 2])
-            hp = 0.5 * ((pb[p, 0] - pa[p, 0]) ** 2 + (pb[p, 1] - pa[p, 1]) ** 2 + (pb[p, 2] - pa[p, 2]) ** 2) ** 0.5 + pr[p]
-            lb = ((cx - qx) ** 2 + (cy - qy) ** 2 + (cz - qz) ** 2) ** 0.5 - hu - hp
-            if lb >= best:
-                continue
-            d = segment_distance_pair(ua[u, 0], ua[u, 1], ua[u, 2], ub[u, 0], ub[u, 1], ub[u, 2],
-                                      pa[p, 0], pa[p, 1], pa[p, 2], pb[p, 0], pb[p, 1], pb[p, 2], ur[u], pr[p])[0]
-            if d < best:
-                best = d
-        out[u] = best
 
 
 # ------------------------------------------------------------------------------ the arm
@@ -328,7 +302,7 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
         if not len(pr):
             return np.full(N, CAP_M)
         d = np.empty(len(UR))
-        _min_dist_kernel(UA, UB, UR, np.ascontiguousarray(pa), np.ascontiguousarray(pb), np.ascontiguousarray(pr),
+        min_distance_kernel(UA, UB, UR, np.ascontiguousarray(pa), np.ascontiguousarray(pb), np.ascontiguousarray(pr),
                          CAP_M, d)
         return d[inv].reshape(N, M).min(axis=1)
 

@@ -56,10 +56,10 @@ Cost (2-core Xeon VM, N = 130, random pairs): ~30 ns per pair inside numba code;
 5 us per ``segment_distances_into`` call from Python (of which ~1 us is numba's argument
 dispatch), against ~43 us for the numpy version.
 
-Caching: ``cache=True`` stores the machine code in ``app/geometry/__pycache__``; it is
-invalidated when this file changes.  Numba does NOT invalidate the cache of *another*
-module's cached njit function that calls :func:`segment_distance_pair` when only this
-file changes, so after editing this file clear that module's cache too.
+Caching: ``cache=True``; :mod:`app._numba_cache` names the cache directory after a hash of every
+kernel file and the oracle modules they import constants from, so editing this file (or
+``distance.py``) also refreshes the kernels of other modules that inline
+:func:`segment_distance_pair`.
 """
 
 from __future__ import annotations

@@ -1,13 +1,21 @@
-"""Compiled (numba) fast paths of the control law and the Cartesian task.
+"""Compiled (numba) fast paths of the control law, the Cartesian task, the joint-limit box, SSM,
+and the fused tick.
 
 Each kernel computes exactly what its plain numpy counterpart computes and is checked against
-it in ``tests/test_control_kernels.py``:
+it in ``tests/test_control.py`` and ``tests/test_limits_ssm.py``:
 
 * :func:`vic_law` — :meth:`app.control.impedance.VirtualImpedance.compute` (eqs 19-22, 33 and
   the acceleration bound);
 * :func:`cartesian_task` — :meth:`app.control.tasks.CartesianImpedance.terms`'s qdd_o;
 * :func:`acceleration_box`, :func:`prioritised_saturation` — the same names in
-  :mod:`app.control.limits` (joint limits as a box on qdd; the task cut before the avoidance).
+  :mod:`app.control.limits` (joint limits as a box on qdd; the task cut before the avoidance);
+* :func:`ssm_margin` — :func:`app.control.ssm.ssm_margin`;
+* :func:`fused_vic_tick` — :class:`app.control.tick.ControlTick`'s composed path, in one call.
+
+Constants and codes (SIGMA_FLOOR, ORIENTATION_FADE_R, PSI_CODES, BIND_*, the region indices) are
+owned by the numpy modules and imported here. :func:`vic_law` returns a :class:`LawResult`. The
+fused tick returns a plain tuple (numba boxes a NamedTuple at about twice a tuple's cost, and it
+runs at 20 kHz) that :class:`FusedTick` names: ``FusedTick._make(fused_vic_tick(...))``.
 
 The numpy versions are the readable statement of the maths (and the oracle); these exist only
 because the paper's loop runs at 20 kHz and numpy's per-call overhead alone exceeds 50 us.
@@ -15,13 +23,52 @@ because the paper's loop runs at 20 kHz and numpy's per-call overhead alone exce
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
+from app.control.impedance import SIGMA_FLOOR
+from app.control.limits import BIND_ACCEL, BIND_POSITION, BIND_SPEED
+from app.control.regions import REGION_INDEX, S_BO, S_BP, S_O, S_P
+from app.control.tasks import ORIENTATION_FADE_R, TASK_JOINT
+from app.risk._kernels import risk_kernel
+from app.risk.shaping import PSI_CODES
+from app.robot._kernels import link_kernel, tool_kernel
+
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
-PSI_CODES = {"linear": 0, "smooth": 1}
-SIGMA_FLOOR = 1e-12  # same as app.control.impedance.SIGMA_FLOOR
-ORIENTATION_FADE_R = 0.1  # same as app.control.tasks.ORIENTATION_FADE_R
+_EPS = float(np.finfo(float).eps)
+_PSI_LINEAR = PSI_CODES["linear"]
+_R_O, _R_BO, _R_BP, _R_P = REGION_INDEX[S_O], REGION_INDEX[S_BO], REGION_INDEX[S_BP], REGION_INDEX[S_P]
+
+
+class LawResult(NamedTuple):
+    """What :func:`vic_law` returns, by name."""
+
+    qdd: np.ndarray  # the command
+    sigma: np.ndarray  # (k,) non-zero singular values of J
+    psi: np.ndarray  # (k,) diagonal of Psi
+    b_f: float  # eq 33 factor
+    saturated: bool
+    region: int  # index into app.control.regions.REGIONS
+    satinfo: np.ndarray  # (task scale, avoidance scale, joint, bound code): app.control.impedance.saturation_of
+
+
+class FusedTick(NamedTuple):
+    """What :func:`fused_vic_tick` returns, by name (the first seven fields are LawResult's)."""
+
+    qdd: np.ndarray
+    sigma: np.ndarray
+    psi: np.ndarray
+    b_f: float
+    saturated: bool
+    region: int  # index into REGIONS
+    satinfo: np.ndarray
+    risk: tuple  # app.risk._kernels.RiskRows, as a plain tuple
+    tool: tuple  # app.robot._kernels.tool_kernel: app.robot.model.ToolState's fields
+    qdd_o: np.ndarray  # the task's command
+    xd: np.ndarray  # tool point velocity
+    ssm: tuple  # app.control.ssm.SSMState's fields (margin, scale, pair)
 
 
 @njit(**_JIT)
@@ -55,29 +102,29 @@ def acceleration_box(q, qd, dt, q_min, q_max, v_max, a_max):
         room_lo = q[i] - q_min[i]
         if room_lo < 0.0:
             room_lo = 0.0
-        h, bh = A, 1
+        h, bh = A, BIND_ACCEL
         c = (V - qd[i]) / dt
         if c < h:
-            h, bh = c, 2
+            h, bh = c, BIND_SPEED
         c = 2.0 * (room_hi - qd[i] * dt) / (dt * dt)
         if c < h:
-            h, bh = c, 3
+            h, bh = c, BIND_POSITION
         hh = 0.5 * A * dt
         x = room_hi - 0.5 * dt * qd[i]
         c = (-hh + np.sqrt(hh * hh + 2.0 * A * (x if x > 0.0 else 0.0)) - qd[i]) / dt
         if c < h:
-            h, bh = c, 3
-        l, bl = -A, 1
+            h, bh = c, BIND_POSITION
+        l, bl = -A, BIND_ACCEL
         c = (-V - qd[i]) / dt
         if c > l:
-            l, bl = c, 2
+            l, bl = c, BIND_SPEED
         c = 2.0 * (-room_lo - qd[i] * dt) / (dt * dt)
         if c > l:
-            l, bl = c, 3
+            l, bl = c, BIND_POSITION
         x = room_lo + 0.5 * dt * qd[i]
         c = (hh - np.sqrt(hh * hh + 2.0 * A * (x if x > 0.0 else 0.0)) - qd[i]) / dt
         if c > l:
-            l, bl = c, 3
+            l, bl = c, BIND_POSITION
         if l > h:
             b = -qd[i] / dt
             if b > A:
@@ -162,9 +209,7 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
     prioritised saturation of ``P̄ q̈_r`` (kept) and ``N̄ q̈_o`` (cut first) into the joint-limit box
     ``[lo, hi]``; otherwise, with ``use_amax``, the uniform acceleration bound (the paper's sims).
 
-    Returns ``(qdd, sigma (k,), psi (k,), b_f, saturated, region, satinfo)`` with region the index
-    into app.control.regions.REGIONS (S_o, S_Bo, S_Bp, S_p; eq 25) and ``satinfo`` = (task scale,
-    avoidance scale, joint, bound code)."""
+    Returns a :class:`LawResult` (``region``: the index into app.control.regions.REGIONS, eq 25)."""
     n = qd.shape[0]
     m = J.shape[0]
     b_f = 0.0
@@ -182,11 +227,11 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
     if m == 0:
         if use_box:
             out, info = prioritised_saturation(np.zeros(n), qdd_o, lo, hi, blo, bhi)
-            return out, np.zeros(0), np.zeros(0), b_f, info[0] < 1.0 or info[1] < 1.0, 0, info
+            return LawResult(out, np.zeros(0), np.zeros(0), b_f, info[0] < 1.0 or info[1] < 1.0, _R_O, info)
         out, sat = _bound(qdd_o.copy(), a_max, use_amax)
-        return out, np.zeros(0), np.zeros(0), b_f, sat, 0, _NO_SAT.copy()
+        return LawResult(out, np.zeros(0), np.zeros(0), b_f, sat, _R_O, _NO_SAT.copy())
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    tol = max(m, n) * 2.220446049250313e-16 * s[0]
+    tol = max(m, n) * _EPS * s[0]
     if tol < SIGMA_FLOOR:
         tol = SIGMA_FLOOR
     k = 0
@@ -199,7 +244,7 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
         x = sigma[i] / sigma_thre
         if x > 1.0:
             x = 1.0
-        psi[i] = x if psi_code == 0 else x * x * (3.0 - 2.0 * x)
+        psi[i] = x if psi_code == _PSI_LINEAR else x * x * (3.0 - 2.0 * x)
     # rhs = k_r r_+ + c, c = drift + b_r w
     # P̄ q̈_r = -V[(Ψ/σ)Uᵀ(k_r r_+ + c) + Ψ Vᵀ(b_r q̇)] (avoidance), N̄ q̈_o = q̈_o - VΨVᵀq̈_o (task)
     coef_a = np.empty(k)
@@ -235,8 +280,8 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
     for i in range(k):
         if psi[i] < 1.0:
             below += 1
-    region = 0 if k == 0 else (3 if below == 0 else (1 if below == k else 2))
-    return qdd, sigma, psi, b_f, sat, region, info
+    region = _R_O if k == 0 else (_R_P if below == 0 else (_R_BO if below == k else _R_BP))
+    return LawResult(qdd, sigma, psi, b_f, sat, region, info)
 
 
 @njit(**_JIT)
@@ -330,3 +375,55 @@ def ssm_margin(R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, d_c, ia, obs_idx
     elif scale > 1.0:
         scale = 1.0
     return margin, scale, arg
+
+
+@njit(**_JIT)
+def fused_vic_tick(
+    H, J_in, dJ_in, q, qd,
+    p_tool, R_tool,
+    cap_link, cap_a, cap_b, cap_r, support,
+    obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
+    ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
+    q_min, q_max, dbar_C, dbar_self, dbar_J, phi_code, use_env, min_cd,
+    task_code, gains, q_ref, x_ref, xd_ref, xdd_ref,
+    k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax,
+    box_q_min, box_q_max, box_v_max, box_a_max, use_box,
+    use_ssm, ssm_T_r, ssm_unc, ssm_band, ssm_iso_speed,
+):
+    """One VIC tick in one call: link twists and tool state (app.robot._kernels), the risk space
+    (app.risk._kernels), the task's qdd_o, the joint-limit box, the law and SSM. Returns the
+    fields of :class:`FusedTick`. Nothing here re-states the maths."""
+    n = q.shape[0]
+    R, p, J, dJ, V, A = link_kernel(H, J_in, dJ_in, qd)
+    risk = risk_kernel(
+        cap_link, cap_a, cap_b, cap_r, R, p,
+        obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
+        ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
+        J, V, A, support, q, qd, q_min, q_max,
+        dbar_C, dbar_self, dbar_J, phi_code, use_env, min_cd,
+    )
+    tool = tool_kernel(R[n], p[n], p_tool, R_tool, J, V[n], A[n])
+    x, _, Jx, _, omega, a_drift, alpha_drift = tool
+    if task_code == TASK_JOINT:
+        qdd_o = -gains[0] * (q - q_ref) - gains[1] * qd
+        xd = Jx[:3] @ qd
+    else:
+        qdd_o, xd = cartesian_task(
+            Jx, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
+            gains[0], gains[1], gains[2], gains[3], gains[4], orientation_weight(risk.r, risk.J_r),
+        )
+    if use_box:
+        lo, hi, blo, bhi = acceleration_box(q, qd, dt, box_q_min, box_q_max, box_v_max, box_a_max)
+    else:
+        lo = hi = np.zeros(0)
+        blo = bhi = np.zeros(0, np.int64)
+    law = vic_law(
+        risk.J, risk.r_plus, risk.drift, risk.w, qd, qdd_o,
+        k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax, lo, hi, blo, bhi, use_box,
+    )
+    if use_ssm:
+        ssm = ssm_margin(R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, risk.d_cart_m, ia, obs_idx, n_obs_pairs,
+                         qd, box_a_max, ssm_T_r, ssm_unc, ssm_band, ssm_iso_speed)
+    else:
+        ssm = (np.inf, 1.0, -1)
+    return law[0:] + (risk[0:], tool, qdd_o, xd, ssm)

@@ -1,30 +1,63 @@
 """Compiled fast path of :meth:`app.risk.space.RiskSpace.evaluate` (numba).
 
 One fused kernel does, per tick: capsule end points in the world frame, every Cartesian pair's
-distance (the scalar kernel of :mod:`app.geometry.distance_numba`), the active rows' J_r, J,
+distance (the scalar kernel of :mod:`app.geometry._kernels`), the active rows' J_r, J,
 drift and w (eqs 5-11 and the moving-obstacle terms), the joint-limit rows and phi. The maths,
 row order and conventions are those of the numpy implementation in ``space.py``, which stays
 the oracle: ``tests/test_risk_kernel.py`` checks that both agree to round-off.
 
 The kernel allocates its outputs fresh each tick (a handful of small arrays), so the RiskState
-built from them never aliases the next tick's buffers.
+built from them never aliases the next tick's buffers. It returns a :class:`RiskRows`; inside the
+fused tick that costs nothing, and the fused tick hands it back to Python as a plain tuple
+(``rows[0:]``: numba boxes a NamedTuple at about twice a tuple's cost) that the caller names with
+``RiskRows._make`` when it needs it. Codes and constants (PHI_CODES, KIND_*) are owned by the
+numpy modules and imported here.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
-from app.geometry.distance_numba import segment_distance_pair
+from app.geometry._kernels import segment_distance_pair
+from app.risk.shaping import PHI_CODES
+from app.risk.space import KIND_JOINT_LOWER, KIND_JOINT_UPPER, KIND_OBSTACLE, KIND_SELF
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
-PHI_CODES = {"paper": 0, "cubic": 1}
+_PHI_PAPER = PHI_CODES["paper"]
+
+
+class RiskRows(NamedTuple):
+    """What :func:`risk_kernel` returns, by name (the fields of RiskState, with ``m`` first)."""
+
+    m: int
+    pair: np.ndarray
+    kind: np.ndarray
+    r: np.ndarray
+    r_plus: np.ndarray
+    dphi: np.ndarray
+    J_r: np.ndarray
+    J: np.ndarray
+    drift: np.ndarray
+    w: np.ndarray
+    r_plus_dot: np.ndarray
+    x_robot_m: np.ndarray
+    x_other_m: np.ndarray
+    d_cart_m: np.ndarray
+    d_joint_rad: np.ndarray
+    min_obstacle_distance_m: float
+    min_self_distance_m: float
+    closest_grad_d: np.ndarray
+    closest_distance_m: float
 
 
 @njit(inline="always", **_JIT)
 def _phi(r, code):
+    """app.risk.shaping.phi for one r (PHI_CODES: paper r^3/3, else cubic r^3)."""
     r2 = r * r
-    if code == 0:
+    if code == _PHI_PAPER:
         return r2 * r / 3.0, r2, 2.0 * r
     return r2 * r, 3.0 * r2, 6.0 * r
 
@@ -39,6 +72,8 @@ def risk_kernel(
     q, qd, q_min, q_max,
     dbar_C, dbar_self, dbar_J, phi_code, use_env, min_centre_dist,
 ):
+    """:class:`RiskRows` (numba builds it; the fused tick passes ``rows[0:]``, a plain tuple, back
+    to Python)."""
     C = cap_link.shape[0]
     K = obs_r.shape[0]
     L_robot = V.shape[0]  # links n+1 (index n+1 = obstacles: no motion from q)
@@ -161,7 +196,7 @@ def risk_kernel(
         r_dot = -dd / dbar
         f, f1, f2 = _phi(rr, phi_code)
         pair[m] = p
-        kind[m] = 0 if is_obs else 1
+        kind[m] = KIND_OBSTACLE if is_obs else KIND_SELF
         r[m] = rr
         r_plus[m] = f
         dphi[m] = f1
@@ -189,7 +224,7 @@ def risk_kernel(
         r_dot = -(sgn * qd[jj]) / dbar_J
         f, f1, f2 = _phi(rr, phi_code)
         pair[m] = P + j
-        kind[m] = 2 if j < n else 3
+        kind[m] = KIND_JOINT_LOWER if j < n else KIND_JOINT_UPPER
         r[m] = rr
         r_plus[m] = f
         dphi[m] = f1
@@ -206,5 +241,5 @@ def risk_kernel(
         w5 = bxx * bny - bxy * bnx
         for k in range(n):
             grad[k] = -(bnx * JW[0, k] + bny * JW[1, k] + bnz * JW[2, k] + w3 * JW[3, k] + w4 * JW[4, k] + w5 * JW[5, k]) * support[la, k]
-    return (m, pair[:m], kind[:m], r[:m], r_plus[:m], dphi[:m], J_r[:m], J[:m], drift[:m], w[:m], rpd[:m],
-            x_r[:m], x_o[:m], d_c, d_j, min_obs, min_self, grad, best_d)
+    return RiskRows(m, pair[:m], kind[:m], r[:m], r_plus[:m], dphi[:m], J_r[:m], J[:m], drift[:m], w[:m], rpd[:m],
+                    x_r[:m], x_o[:m], d_c, d_j, min_obs, min_self, grad, best_d)
