@@ -15,18 +15,12 @@ import pytest
 
 from app.errors import ParamError
 from app.inputs import make_source
+from app.skeleton.body_size import body_height_m
 from app.skeleton.flood import run_flood, standing_frame, standing_pose
-from app.skeleton.format import (
-    FrameError,
-    RejectCounter,
-    body_height_m,
-    frame_to_bytes,
-    merge_reject_json,
-    parse_frame,
-)
+from app.skeleton.format import FrameError, RejectCounter, frame_to_bytes, merge_reject_json, parse_frame
 from app.skeleton.frame import Body, SkeletonFrame
-from app.skeleton.joints import SENSOR_MAPS
 from app.skeleton.intake import AllowList, Intake, _Buckets
+from app.skeleton.joints import SENSOR_MAPS
 from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource
 
 WAIT_S = 3.0

@@ -366,7 +366,7 @@ def test_frames_are_not_mutated_by_parsing():
 
 # ------------------------------------------------------------------------------ body size
 def test_body_size_is_a_reason_and_judged_from_tracked_long_bones_only():
-    from app.skeleton.format import MAX_BODY_HEIGHT_M, MIN_BODY_HEIGHT_M, body_height_m
+    from app.skeleton.body_size import MAX_BODY_HEIGHT_M, MIN_BODY_HEIGHT_M, body_height_m
 
     assert {"body_size", "duplicate_t", "out_of_order"} <= set(REASONS)
     assert (MIN_BODY_HEIGHT_M, MAX_BODY_HEIGHT_M) == (0.5, 2.5)

@@ -24,22 +24,8 @@ Rules (beyond "a JSON object with exactly the keys schema, t, sensor, units, fra
   stature estimated from its *tracked* long limb bones must lie in
   [:data:`MIN_BODY_HEIGHT_M`, :data:`MAX_BODY_HEIGHT_M`] (0.5-2.5 m). This catches metres
   declared as millimetres (a 2 mm person) and garbage coordinates; a body with fewer than
-  :data:`MIN_SIZE_BONES` such bones tracked is not judged (accepted).
-
-Body size rule (posture- and occlusion-robust): bone lengths do not change with posture, so the
-estimate uses the four long limb segments every sensor has -- upper arm (shoulder-elbow),
-forearm (elbow-wrist), thigh (hip-knee), shank (knee-ankle) -- each divided by its typical
-fraction of stature (:data:`STATURE_FRACTIONS`, Drillis & Contini 1966 as tabulated in Winter,
-*Biomechanics and Motor Control of Human Movement*: 0.186, 0.146, 0.245, 0.246), and takes the
-median over the bones whose two ends are both *tracked* (state 2; inferred joints are guesses
-and are not used). A crouching or sitting person keeps their bone lengths, so they are judged
-like a standing one; a person seen only from the waist up (or only one arm: upper arm +
-forearm) is judged from what is visible; fewer than two such bones tracked: not judged. A frame
-is refused if any of its bodies is implausible (the whole frame: a units mix-up affects every
-body). Kinect joint centres carry a few cm of error (and its hip joints sit a little above the
-anatomical ones, lengthening the thighs), so an adult's estimate scatters by ~10-20 %: inside
-the bounds' margins (a 1.75 m adult is 3.5x the lower bound, a 2.1 m one still ~15 % under the
-upper) while a units mix-up is off by 1000x.
+  :data:`~app.skeleton.body_size.MIN_SIZE_BONES` such bones tracked is not judged (accepted).
+  The rule, and why it is robust to posture and occlusion: :mod:`app.skeleton.body_size`.
 
 Not checked here (stateful, per sender): the ordering of ``t`` -- the sources refuse a ``t``
 that is not newer than the last one accepted from the same sender and sensor
@@ -57,19 +43,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.errors import RiskspaceError
-from app.skeleton.frame import FRAMES, SCHEMA, SENSORS, UNITS, Body, SkeletonFrame
-from app.skeleton.joints import JOINT_COUNTS, SENSOR_MAPS
+from app.skeleton.body_size import MAX_BODY_HEIGHT_M, MIN_BODY_HEIGHT_M, body_height_m
+from app.skeleton.frame import FRAMES, SCHEMA, SENSORS, UNIT_SCALE_TO_M, UNITS, Body, SkeletonFrame
+from app.skeleton.joints import JOINT_COUNTS
 
 MAX_DATAGRAM_BYTES = 65507  # largest UDP payload over IPv4
 MAX_FRAME_BYTES = 256 * 1024  # one NDJSON line or one API body
 MAX_BODIES = 6  # Kinect v1/v2 track at most 6 people
 MAX_COORD_M = 10.0  # |x|, |y|, |z| bound [m]; no Kinect sees farther than ~8 m
 MAX_BODY_ID = 2**64  # ids in [0, MAX_BODY_ID)
-UNIT_SCALE_TO_M = {"m": 1.0, "mm": 1e-3}
-MIN_BODY_HEIGHT_M = 0.5  # a small child; a 2 mm "person" (metres sent as mm) is far below
-MAX_BODY_HEIGHT_M = 2.5
-MIN_SIZE_BONES = 2  # tracked long limb bones needed to judge a body's size
-STATURE_FRACTIONS = {"upper_arm": 0.186, "forearm": 0.146, "thigh": 0.245, "shank": 0.246}
 STATES = (0, 1, 2)
 
 TOP_KEYS = ("schema", "t", "sensor", "units", "frame", "bodies")
@@ -312,32 +294,6 @@ def parse_frame(data: bytes | str | dict, max_bytes: int = MAX_FRAME_BYTES, *, c
             )
         bodies.append(Body(id=int(bid), joints=xyz, state=state))
     return SkeletonFrame(t_s=t, sensor=sensor, units=units, frame=obj["frame"], bodies=tuple(bodies))
-
-
-def _size_bones():
-    out = {}
-    for sensor, m in SENSOR_MAPS.items():
-        sel = [(a, b, STATURE_FRACTIONS[c]) for (a, b), c in zip(m.bones, m.limbs) if c in STATURE_FRACTIONS]
-        out[sensor] = (np.array([a for a, _, _ in sel]), np.array([b for _, b, _ in sel]), np.array([f for _, _, f in sel]))
-    return out
-
-
-_SIZE_BONES = _size_bones()  # sensor -> (parent idx, child idx, stature fraction) of the long limb bones
-
-
-def body_height_m(joints, state, sensor: str, units: str = "m") -> float | None:
-    """A body's stature [m] estimated from its tracked long limb bones (module docstring):
-    the median of ``length / STATURE_FRACTIONS[limb]`` over the upper arms, forearms, thighs
-    and shanks whose both ends are tracked (state 2); None when fewer than
-    :data:`MIN_SIZE_BONES` are (not enough to judge). ``joints`` (J, 3) in ``units``."""
-    ia, ib, frac = _SIZE_BONES[sensor]
-    st = np.asarray(state)
-    ok = (st[ia] == 2) & (st[ib] == 2)
-    if int(np.count_nonzero(ok)) < MIN_SIZE_BONES:
-        return None
-    p = np.asarray(joints, dtype=float)
-    lengths = np.linalg.norm(p[ia[ok]] - p[ib[ok]], axis=1) * UNIT_SCALE_TO_M[units]
-    return float(np.median(lengths / frac[ok]))
 
 
 def frame_to_bytes(frame: SkeletonFrame) -> bytes:

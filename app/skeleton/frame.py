@@ -20,6 +20,7 @@ import numpy as np
 SCHEMA = "skel/1"
 SENSORS = ("kinect_v1", "kinect_v2", "azure_kinect")
 UNITS = ("m", "mm")
+UNIT_SCALE_TO_M = {"m": 1.0, "mm": 1e-3}
 FRAMES = ("camera", "robot")
 NOT_TRACKED, INFERRED, TRACKED = 0, 1, 2
 

@@ -45,8 +45,8 @@ from app.errors import ParamError
 from app.geometry.capsules import ObstacleCapsules
 from app.skeleton.calibration import check_rigid
 from app.skeleton.filter import FilterParams, SkeletonFilter
-from app.skeleton.format import UNIT_SCALE_TO_M, FrameError
-from app.skeleton.frame import INFERRED, NOT_TRACKED, SkeletonFrame
+from app.skeleton.format import FrameError
+from app.skeleton.frame import INFERRED, NOT_TRACKED, UNIT_SCALE_TO_M, SkeletonFrame
 from app.skeleton.joints import DEFAULT_RADII_M, SENSOR_MAPS
 
 MAX_RADIUS_M = 1.0
