@@ -82,23 +82,28 @@ def _same(a: SkeletonFrame, b: SkeletonFrame) -> bool:
     return a.to_json() == b.to_json()
 
 
-# ------------------------------------------------------------------------------ UDP
-class Clock:
-    """A hand-driven receiver clock."""
+class ManualClock:
+    """A clock that moves only when the test moves it, or the source sleeps on it."""
 
     def __init__(self, t=100.0):
         self.t = t
+        self.slept: list[float] = []
 
     def __call__(self) -> float:
         return self.t
 
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.t += s
 
+
+# ------------------------------------------------------------------------------ UDP
 @pytest.fixture
 def udp():
     """A UDP source driven in the test's thread: ``send(data)`` puts a datagram in its socket and
     gives the source one turn (``clock`` moves a frame period ahead first, so nothing waits for
     the rate limit)."""
-    rc, sink, clock = RejectCounter(), Collector(), Clock()
+    rc, sink, clock = RejectCounter(), Collector(), ManualClock()
     src = UdpSource("127.0.0.1", 0, sink, rc, clock=clock)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
@@ -172,7 +177,7 @@ def test_udp_oversized_over_ipv6_loopback():
     except OSError:
         pytest.skip("no IPv6 loopback here")
     rc, sink = RejectCounter(), Collector()
-    src = UdpSource("::1", 0, sink, rc, clock=Clock())
+    src = UdpSource("::1", 0, sink, rc, clock=ManualClock())
     try:
         try:
             tx.sendto(b"{" + b" " * 65518 + b"}", ("::1", src.port))  # 65520 bytes
@@ -190,7 +195,7 @@ def test_udp_oversized_over_ipv6_loopback():
 
 def test_udp_survives_a_failing_sink():
     rc, sink = RejectCounter(), Collector(fail_first=2)
-    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None, clock=Clock())
+    src = UdpSource("127.0.0.1", 0, sink, rc, max_rate_hz=None, clock=ManualClock())
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for k in range(3):
@@ -371,21 +376,6 @@ def test_file_source_oversized_line_and_missing_file(tmp_path):
         FileSource(tmp_path / "nope.ndjson", sink, rc)
     with pytest.raises(ParamError):
         FileSource(p, sink, rc, speed=0.0)
-
-
-class ManualClock:
-    """A clock that moves only when the source sleeps on it."""
-
-    def __init__(self, t=100.0):
-        self.t = t
-        self.slept: list[float] = []
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.slept.append(s)
-        self.t += s
 
 
 class ReceivedAt(Collector):
