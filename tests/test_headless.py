@@ -11,7 +11,7 @@ import pytest
 
 from app.cli import main
 from app.runtime.engine import Engine, EngineConfig
-from app.runtime.report import REPORT_FIELDS
+from app.sim.report import REPORT_FIELDS
 from app.runtime.schedule import FrameSchedule
 from app.sim.scenarios import SCENARIOS
 from app.skeleton.format import RejectCounter
@@ -167,4 +167,26 @@ def test_accepted_counts_frames_of_a_live_source_with_the_loop_in_its_own_proces
     finally:
         tx.close()
         src.stop()
+        eng.stop()
+
+
+@pytest.mark.realtime
+def test_the_loop_answers_commands_while_stepping():
+    """Issue 9: 'step' with many ticks blocked every command; now the loop works the steps off in
+    chunks and answers other commands in between (and the step caller gets its ticks back)."""
+    eng = Engine(EngineConfig(rate_hz=1000, realtime=True, scenario="exp2", autostart=False))
+    eng.start()
+    try:
+        out = {}
+        t = threading.Thread(target=lambda: out.update(eng.run_action("step", 10_000)))
+        k0 = eng.k
+        t.start()
+        while eng._steps_left == 0 and t.is_alive():
+            pass
+        eng.set_params({"sigma_thre": 0.02})  # answered between two chunks
+        assert eng._steps_left > 0  # ... while the steps are still being worked off
+        t.join(60)
+        assert out["tick"] == k0 + 10_000 and out["stepping"] == 0
+        assert eng.params["sigma_thre"] == 0.02
+    finally:
         eng.stop()

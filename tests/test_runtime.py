@@ -15,7 +15,7 @@ from app.runtime import params as P
 from app.runtime.engine import Engine, EngineConfig
 from app.runtime.recording import Recorder, read_recording
 from app.runtime.replay import replay
-from app.runtime.report import REPORT_FIELDS
+from app.sim.report import REPORT_FIELDS
 from app.sim.human import human_joints
 from app.skeleton.format import parse_frame
 

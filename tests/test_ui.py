@@ -72,10 +72,10 @@ def test_pair_risks_colour_the_right_capsules():
     robot = {"link3#0": 2, "link5#0": 3, "link6#0": 4}
     labels = ["body1:Spine-Head", "body1:WristRight-HandRight"]
     active = [
-        {"pair": "link5#0~body1:WristRight-HandRight", "kind": 0, "r": 0.3, "x_robot": [0, 0, 1], "x_other": [0.2, 0, 1]},
-        {"pair": "link6#0~obstacle1", "kind": 0, "r": 0.5, "x_robot": [0, 0, 1], "x_other": [0.1, 0, 1]},  # older names
-        {"pair": "link3#0~link6#0", "kind": 1, "r": 0.1, "x_robot": [0, 0, 1], "x_other": [0, 0.1, 1]},
-        {"pair": "elbow:upper_limit", "kind": 3, "r": 0.9, "x_robot": None, "x_other": None},
+        {"robot_capsule": "link5#0", "other": "body1:WristRight-HandRight", "kind": 0, "r": 0.3, "x_robot": [0, 0, 1], "x_other": [0.2, 0, 1]},
+        {"robot_capsule": "link6#0", "other": "obstacle1", "kind": 0, "r": 0.5, "x_robot": [0, 0, 1], "x_other": [0.1, 0, 1]},  # unlabelled
+        {"robot_capsule": "link3#0", "other": "link6#0", "kind": 1, "r": 0.1, "x_robot": [0, 0, 1], "x_other": [0, 0.1, 1]},
+        {"robot_capsule": "elbow", "other": "upper_limit", "kind": 3, "r": 0.9, "x_robot": None, "x_other": None},
     ]
     risk_h, risk_r, p0, p1, cols, best = pair_risks(active, labels, robot, 2, 5)
     assert np.isnan(risk_h[0]) and risk_h[1] == 0.5

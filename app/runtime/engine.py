@@ -1,8 +1,15 @@
-"""The engine: the control loop and everything it talks to, in one direction.
+"""The engine: the control loop — its commands and run state — composed of single-concept parts:
 
-    skeleton frames (sources' threads, or the simulated scenario) ──▶ inbox
-    inbox + commands ──(between ticks)──▶ human model ──▶ tick (app.control) ──▶ integrator
-                     ──▶ report accumulator, recorder queue, snapshot (every ~33 ms)
+    skeleton frames (sources' threads, or the simulated scenario) ──▶ inbox ──▶ SkeletonWorker
+    inbox + commands ──(between ticks)──▶ human model ──▶ ClosedLoop (app.sim.closed_loop: tick,
+        bounded command, integrator, report) ──▶ RobotStateBuffer, recorder queue, Publisher
+
+* app.runtime.controllers — the tick built from the parameters (rebuilt only where they changed);
+* app.sim.closed_loop — the pure step (shared with the paper's simulations);
+* app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live);
+* app.runtime.workers — the human model beside the loop;
+* app.runtime.publisher — the ~30 Hz snapshot of one tick; app.runtime.contracts its records;
+* app.runtime.loop_stats — jitter, compute time, overruns.
 
 The loop thread owns all mutable state. Other threads (API, UI, sources) only put commands and
 frames on queues and read the latest published :class:`Snapshot` (an immutable dict swap), so a
@@ -23,34 +30,34 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from app.control.baselines import TransposeJacobian, VelocityLevel
-from app.control.impedance import VirtualImpedance
-from app.control.regions import REGION_INDEX, REGION_WORDS, REGIONS
 from app.control.limits import JointLimits
-from app.control.tasks import CartesianImpedance, JointImpedance
-from app.control.tick import ControlTick
-from app.control.trajectory import triangle
+from app.control.regions import REGIONS
 from app.errors import ParamError, RiskspaceError
 from app.geometry.capsules import ObstacleCapsules
 from app.robot.model import RobotModel
 from app.runtime import params as P
+from app.runtime.controllers import ControllerFactory
+from app.runtime.loop_stats import LoopStats, sleep_until
+from app.runtime.publisher import SNAPSHOT_HZ, Publisher, capsules_json, tick_fields
 from app.runtime.recording import FORMAT, Recorder
-from app.runtime.report import ReportAccumulator
+from app.runtime.state_buffer import RobotStateBuffer
+from app.runtime.workers import SkeletonWorker
+from app.sim.closed_loop import ClosedLoop
 from app.sim.integrator import integrate
+from app.sim.report import ReportAccumulator
 from app.skeleton.format import FrameError, RejectCounter
 from app.skeleton.human_model import HumanModel
 
-SNAPSHOT_HZ = 30.0
 STATE_RECORD_HZ = 100.0
 SKELETON_HZ = 30.0
 ACTIONS = ("start", "pause", "reset", "step")
 MAX_STEPS = 10_000  # per "step" command (the API answers 422 beyond)
 STEP_CHUNK = 50  # ticks advanced per loop iteration while stepping: the loop keeps answering commands
+STEP_WAIT_S = 60.0  # a step call waits at most this long for its ticks (10 000 take ~0.2 s live)
 
 
 @dataclass(frozen=True)
@@ -88,6 +95,7 @@ class Engine:
         self.rejects = RejectCounter()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # (frame, source label) from sources
         self._cmds: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done Event, result holder)
+        self._steps_idle = threading.Event()  # set while no "step" command is being worked off
         self._snapshot: dict = {}
         self._recorder: Recorder | None = None
         self._last_frame = None
@@ -107,6 +115,7 @@ class Engine:
         self._build_human_model()
         self._home = self.robot.q_home_rad.copy()
         self._reset_state()
+        self._factory = ControllerFactory(self.robot, self._home, self.limits)
         self._tick = None
         self._rebuild_controller()
         if self.config.scenario:
@@ -127,35 +136,23 @@ class Engine:
         self.q = self._home.copy()
         self.qd = np.zeros(self.robot.n)
         self.report_acc = ReportAccumulator(self.dt_s, self.limits.v_max_rad_s, self.limits.a_max_rad_s2)
+        if getattr(self, "_closed_loop", None) is not None:
+            self._closed_loop.report = self.report_acc
         self.task_phase_s = 0.0  # the task's phase: advances at the SSM speed scale (app.control.ssm)
         self._ssm_scale = 1.0
         self._frames_applied = 0
         self._last_frame_tick = None
-        self._loop_stats = _LoopStats()
+        self._loop_stats = LoopStats()
         self._fault = None
         self._stale_braking = False
         self._last_res = None
         self._schedule_i = 0
         self._steps_left = 0
+        self._steps_idle.set()
 
     def _rebuild_controller(self):
-        p = self.params
-        robot = self.robot
-        if p["task"] == "triangle":
-            x0 = robot.tool(robot.kinematics(self._home, np.zeros(robot.n))).x_m
-            task = CartesianImpedance(triangle(x0, size_m=0.2, edge_time_s=1.5), K_x=p["K_x"], B_x=p["B_x"])
-        else:
-            task = JointImpedance(self._home, K_q=p["K_q"], B_q=p["B_q"])
-        if p["controller"] == "vic":
-            ctrl = VirtualImpedance(P.vic_params(p))
-        elif p["controller"] == "tj":
-            ctrl = TransposeJacobian(k_r=p["k_r"], b_r=p["b_r"], K_x=p["K_x"], B_x=p["B_x"])
-        else:
-            ctrl = VelocityLevel(K_x=p["K_x"])
-        old = self._tick
-        self._tick = ControlTick(robot, ctrl, task, P.risk_params(p), limits=self.limits, ssm=P.ssm_params(p))
-        if old is not None:  # keep the pair tables (and warm caches) across rebuilds
-            self._tick.risk_space = old.risk_space
+        self._tick = self._factory.tick_for(self.params)
+        self._closed_loop = ClosedLoop(self._tick, self.dt_s, self.limits.q_min_rad, self.limits.q_max_rad, self.report_acc)
 
     def _load_scenario(self, name: str):
         from app.sim.scenarios import SCENARIOS
@@ -206,9 +203,15 @@ class Engine:
 
         def apply():
             self._command(action, steps)
-            return {"running": self.running, "tick": self.k}
+            return {"running": self.running, "tick": self.k, "stepping": self._steps_left}
 
-        return self.submit(apply)
+        out = self.submit(apply)
+        if action == "step" and out.get("stepping"):
+            # the loop advances them a chunk per iteration and answers other commands in between;
+            # this caller waits for its own steps (a pause or a reset ends them early)
+            self._steps_idle.wait(STEP_WAIT_S)
+            out = {"running": self.running, "tick": self.k, "stepping": self._steps_left}
+        return out
 
     def load_scenario(self, name: str) -> dict:
         from app.sim.scenarios import SCENARIOS
@@ -336,7 +339,7 @@ class Engine:
         if self.config.realtime:
             self._worker = SkeletonWorker(self.human, self._inbox, self.rejects, lambda: self.k * self.dt_s)
             self._worker.start()
-            self._publisher = _Publisher(self)
+            self._publisher = Publisher(self._publish)
             self._publisher.start()
         self._thread = threading.Thread(target=self._loop, name="control-loop", daemon=True)
         self._thread.start()
@@ -374,7 +377,7 @@ class Engine:
                 next_t += period
                 delay = next_t - time.perf_counter()
                 if delay > 0:
-                    _sleep_until(next_t)
+                    sleep_until(next_t)
                 elif delay < -0.05:  # far behind (debugger, suspend): resynchronise, count it
                     next_t = time.perf_counter()
             else:
@@ -400,6 +403,7 @@ class Engine:
         elif action == "pause":
             self.running = False
             self._steps_left = 0
+            self._steps_idle.set()
         elif action == "reset":
             self._reset_state()
             self.running = False
@@ -408,6 +412,7 @@ class Engine:
             self._record("/commands", {"action": action, "arg": arg})
             if self.loop_alive:  # the loop advances them a chunk per iteration, answering commands between
                 self._steps_left = int(arg)
+                self._steps_idle.clear()
             else:
                 for _ in range(int(arg)):
                     self._advance()
@@ -427,6 +432,9 @@ class Engine:
             self._steps_left -= n
             for _ in range(n):
                 self._advance()
+            if self._steps_left == 0:
+                self._publish(self._last_res)  # the caller reads its steps back at once
+                self._steps_idle.set()
         else:  # paused: the arm holds still; say so to 200 Hz readers (the drives' watchdog) and the UI
             self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
             if self._iter % max(1, int(round(1.0 / (SNAPSHOT_HZ * self.dt_s)))) == 0:
@@ -439,28 +447,10 @@ class Engine:
         self._take_frames(t)
         obstacles = self._obstacles
         live_stale = not self.simulated_person and self._is_stale(k)  # simulated people are never stale
-        if live_stale:
-            qdd = self._tick.brake(self.q, self.qd, dt)
-            res = None
-            self._stale_braking = True
-        else:
-            self._stale_braking = False
-            res = self._tick(self.q, self.qd, obstacles, self.task_phase_s, dt, self._ssm_scale)
-            qdd = res.qdd_rad_s2
-        qd_before = self.qd
-        self.q, self.qd = integrate(self.q, self.qd, qdd, dt, self.limits.q_min_rad, self.limits.q_max_rad)
-        acc = self.report_acc
-        if res is not None:
-            summary = res.summary()
-            acc.add(REGION_INDEX[res.region], summary, qd_before, qdd, res.fault is not None)
-            ssm = res.ssm
-            self.task_phase_s += self._ssm_scale * dt  # the scale this tick's task ran at
-            self._ssm_scale = ssm.scale
-            acc.add_safety(self.qd, qdd, summary[0], self.params["dbar_C_m"], ssm.margin_m, res.saturated)
-        else:
-            acc.add(0, (np.inf, np.inf, 0.0, float("nan")), qd_before, qdd, True)
-            self._ssm_scale = 0.0  # braking: the task holds its phase
-            acc.add_safety(self.qd, qdd, np.inf, self.params["dbar_C_m"], np.inf, False)
+        self._stale_braking = live_stale
+        st = self._closed_loop.step(self.q, self.qd, obstacles, self.task_phase_s, self._ssm_scale, braking=live_stale)
+        self.q, self.qd, self.task_phase_s, self._ssm_scale = st.q, st.qd, st.phase_s, st.speed_scale
+        res = st.res
         self.k = k + 1
         self._last_res = res
         self.state_out.write(self.k, self.k * dt, self.q, self.qd, self._stale_braking)
@@ -551,33 +541,24 @@ class Engine:
             "running": self.running,
         }
 
-    def _pair_label(self, tab, pair: int) -> str:
-        """``link5#0~body1:ElbowRight-WristRight`` for a person's bone, the table's name otherwise."""
-        name = tab.pair_name(self.robot, pair)
-        labels = self._obstacles.labels
-        if pair < tab.n_obstacle_pairs:
-            j = int(tab.obstacle_index[pair])
-            if 0 <= j < len(labels):
-                return f"{self.robot.capsules.names[tab.ia[pair]]}~{labels[j]}"
-        return name
-
     # ------------------------------------------------------------------ snapshot
     def _request_publish(self, res):
-        """The loop hands the latest tick over; the publisher thread (live) builds the dict."""
+        """The loop hands the tick it just ran over; the publisher thread (live) builds the dict."""
+        state = (res, self.k, self.q, self.qd, self._stale_braking, self._obstacles)
         if self._publisher is not None:
-            self._publisher.offer(res, self.k, self.q, self.qd, self._stale_braking)
+            self._publisher.offer(*state)
         else:
-            self._publish(res)
+            self._publish(*state)
 
-    def _publish(self, res, k=None, q=None, qd=None, stale_braking=None):
+    def _publish(self, res, k=None, q=None, qd=None, stale_braking=None, obstacles=None):
+        """Store the snapshot of one tick (by default the newest); every field from that tick."""
         k = self.k if k is None else k
         q = self.q if q is None else q
         qd = self.qd if qd is None else qd
         stale_braking = self._stale_braking if stale_braking is None else stale_braking
+        obstacles = self._obstacles if obstacles is None else obstacles
         t = k * self.dt_s
         status = self.human.status(t)
-        status["stale"] = self._is_stale(k)
-        status["frame_age_s"] = None if self._last_frame_tick is None else (k - self._last_frame_tick) * self.dt_s
         snap = {
             "t_s": t,
             "tick": k,
@@ -591,230 +572,19 @@ class Engine:
             "loop": self._loop_stats.summary(self.config.rate_hz, self.config.realtime),
             "skeleton": {
                 "source": self.config.source,
-                **{k: status[k] for k in ("frame_age_s", "stale") if k in status},
+                "frame_age_s": None if self._last_frame_tick is None else (k - self._last_frame_tick) * self.dt_s,
+                "stale": self._is_stale(k),
                 "bodies": status.get("bodies", 0),
                 "frames": self._frames_applied,
                 "rejected": self.rejects.snapshot().to_json(),
             },
             "stale_braking": stale_braking,
-            "human": _capsules_json(self._obstacles),
+            "human": capsules_json(obstacles),
             "recording": self.recording_status(),
             "params": dict(self.params),
         }
-        if res is not None:
-            out, risk, task = res.out, res.risk, res.task
-            snap.update(
-                region=out.region,
-                region_words=REGION_WORDS[out.region],
-                sigma=out.sigma.tolist(),
-                sigma_min=None if not out.sigma.size else float(out.sigma.min()),
-                psi=out.psi.tolist(),
-                b_f=out.b_f,
-                saturated=out.saturated,
-                saturation=out.saturation.to_json(self.robot.joint_names),
-                fault=out.fault,
-                ssm_margin_m=_finite(res.ssm.margin_m),
-                ssm_scale=res.ssm.scale,
-            )
-            if risk is not None:
-                caps = self.robot.capsules
-                n_obstacles = (risk.d_cart_m.size - caps.self_pairs.shape[0]) // caps.radius_m.size
-                tab = self._tick.risk_space.table(int(n_obstacles))
-                snap.update(
-                    r_plus_norm=risk.r_plus_norm,
-                    min_distance_m=_finite(risk.min_obstacle_distance_m),
-                    min_self_distance_m=_finite(risk.min_self_distance_m),
-                    active=[
-                        {"pair": self._pair_label(tab, int(p)), "kind": int(kd), "r": float(r), "r_plus": float(rp),
-                         "x_robot": _pt(xr), "x_other": _pt(xo)}
-                        for p, kd, r, rp, xr, xo in zip(risk.pair, risk.kind, risk.r, risk.r_plus, risk.x_robot_m, risk.x_other_m)
-                    ],
-                )
-            if task is not None:
-                snap.update(tool_m=task.x_m.tolist(), target_m=task.ref.x_m.tolist(), tracking_error_m=task.tracking_error_m)
-        else:
-            snap.update(region="S_o", region_words="stopped: no fresh skeleton" if stale_braking else REGION_WORDS["S_o"],
-                        sigma=[], sigma_min=None, psi=[], fault=None, ssm_margin_m=None, ssm_scale=0.0 if stale_braking else 1.0)
+        snap.update(tick_fields(self.robot, self._tick.risk_space, res, obstacles, stale_braking))
         self._snapshot = snap
-
-
-class RobotStateBuffer:
-    """The loop's newest q, qd in a flat float64 buffer with a sequence counter (a seqlock), so a
-    reader in another thread or process (the drive streamer) never sees a torn vector. In the
-    engine's process it is a plain array; :class:`~app.runtime.process.EngineProcess` gives the
-    child a shared-memory one."""
-
-    def __init__(self, n: int, buf=None):
-        self.n = n
-        self._raw = buf if buf is not None else np.zeros(4 + 2 * n)
-        self._a = np.frombuffer(self._raw, dtype=np.float64) if buf is not None else self._raw
-
-    @staticmethod
-    def size(n: int) -> int:
-        return 4 + 2 * n
-
-    def write(self, tick: int, t_s: float, q, qd, stale: bool):
-        a, n = self._a, self.n
-        a[0] += 1.0  # odd: writing
-        a[1], a[2], a[3] = tick, t_s, 1.0 if stale else 0.0
-        a[4 : 4 + n] = q
-        a[4 + n : 4 + 2 * n] = qd
-        a[0] += 1.0  # even: consistent
-
-    def read(self) -> dict:
-        a, n = self._a, self.n
-        for _ in range(1000):
-            s0 = a[0]
-            if s0 % 2 == 0:
-                snap = a.copy()
-                if a[0] == s0:
-                    return {"tick": int(snap[1]), "t_s": float(snap[2]), "stale_braking": bool(snap[3]),
-                            "q": snap[4 : 4 + n].copy(), "qd": snap[4 + n :].copy(), "seq": int(s0)}
-        raise RiskspaceError("robot state buffer kept changing under the reader")
-
-
-class SkeletonWorker:
-    """Runs the human model on incoming frames (and generates the simulated person's frames)
-    beside the loop, so the 30 Hz skeleton work never lands inside a 1 ms tick."""
-
-    def __init__(self, human, inbox: queue.SimpleQueue, rejects, now_s):
-        self.human = human
-        self._now_s = now_s  # the loop's tick time: the filter and staleness run on one clock
-        self._inbox = inbox  # (frame, source) from sources, or (_SIM, (scenario, t, points))
-        self._rejects = rejects
-        self._out: queue.SimpleQueue = queue.SimpleQueue()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="skeleton", daemon=True)
-
-    def start(self):
-        self._thread.start()
-
-    def stop(self):
-        self._stop.set()
-        self._inbox.put((None, None))  # wake it
-        self._thread.join(2.0)
-
-    def request_sim(self, scenario, t_s: float, robot_points):
-        self._inbox.put((_SIM, (scenario, t_s, robot_points)))
-
-    def results(self):
-        while True:
-            try:
-                yield self._out.get_nowait()
-            except queue.Empty:
-                return
-
-    def _process(self, frame, source):
-        try:
-            self._out.put((frame, source, self.human.update(frame, self._now_s())))
-        except FrameError as exc:
-            self._rejects.reject(exc)
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                a, b = self._inbox.get(timeout=0.5)  # blocks: no polling, no GIL taken while idle
-            except queue.Empty:
-                continue
-            if a is _SIM:
-                scenario, t_s, pts = b
-                self._process(scenario.frame_at(t_s, pts), "sim")
-            elif a is not None:
-                self._process(a, b)
-
-
-_SIM = object()
-
-
-class _Publisher:
-    """Builds the ~30 Hz snapshot dict off the loop thread from what the loop offered."""
-
-    def __init__(self, engine):
-        self._engine = engine
-        self._slot = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="publisher", daemon=True)
-
-    def start(self):
-        self._thread.start()
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(2.0)
-
-    def offer(self, res, k, q, qd, stale_braking):
-        self._slot = (res, k, q, qd, stale_braking)  # q, qd are fresh arrays each tick (never mutated)
-
-    def _run(self):
-        while not self._stop.is_set():
-            slot, self._slot = self._slot, None
-            if slot is not None:
-                try:
-                    self._engine._publish(*slot)
-                except Exception:  # noqa: BLE001 - a snapshot glitch must not kill the publisher
-                    pass
-            time.sleep(1.0 / (2 * SNAPSHOT_HZ))
-
-
-def _capsules_json(obs: ObstacleCapsules) -> dict:
-    return {"a": obs.a_m.tolist(), "b": obs.b_m.tolist(), "radius": obs.radius_m.tolist(), "labels": list(obs.labels)}
-
-
-def _finite(x: float):
-    return float(x) if np.isfinite(x) else None
-
-
-def _pt(x):
-    return None if not np.all(np.isfinite(x)) else [float(v) for v in x]
-
-
-def _sleep_until(deadline: float):
-    """Sleep (releasing the GIL) until the deadline. No spinning: a spinning loop would hold the
-    GIL and starve the skeleton and snapshot threads; Linux wakes us within ~0.1 ms."""
-    rem = deadline - time.perf_counter()
-    if rem > 0:
-        time.sleep(rem)
-
-
-class _LoopStats:
-    """Jitter (tick start vs deadline), compute time and overruns over the last ~2 s."""
-
-    def __init__(self, window: int = 2000):
-        self.jitter = deque(maxlen=window)
-        self.compute = deque(maxlen=window)
-        self.overruns = 0  # ticks that started a full period late or computed longer than a period
-        self.late = 0
-        self.long = 0
-        self.ticks = 0
-
-    def add(self, late_s: float, compute_s: float, period_s: float):
-        self.ticks += 1
-        self.jitter.append(late_s)
-        self.compute.append(compute_s)
-        late, long = late_s > period_s, compute_s > period_s
-        self.late += late
-        self.long += long
-        if late or long:
-            self.overruns += 1
-
-    def summary(self, rate_hz: float, realtime: bool) -> dict:
-        if not self.compute:
-            return {"rate_hz": rate_hz, "realtime": realtime, "ticks": 0, "overruns": 0}
-        j = np.abs(np.asarray(self.jitter)) * 1e6
-        c = np.asarray(self.compute) * 1e6
-        return {
-            "rate_hz": rate_hz,
-            "realtime": realtime,
-            "ticks": self.ticks,
-            "overruns": self.overruns,
-            "late_ticks": self.late,
-            "long_ticks": self.long,
-            "jitter_us_p50": float(np.percentile(j, 50)),
-            "jitter_us_p99": float(np.percentile(j, 99)),
-            "jitter_us_max": float(j.max()),
-            "tick_us_p50": float(np.percentile(c, 50)),
-            "tick_us_p99": float(np.percentile(c, 99)),
-        }
 
 
 __all__ = ["Engine", "EngineConfig", "ACTIONS", "REGIONS"]

@@ -47,7 +47,8 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us in order
-    from app.runtime.engine import Engine, RobotStateBuffer
+    from app.runtime.engine import Engine
+    from app.runtime.state_buffer import RobotStateBuffer
 
     priority = _realtime_priority()
     import sys
@@ -118,7 +119,7 @@ class EngineProcess:
         self._cmd, child_cmd = ctx.Pipe()
         self._snap_in, child_snap = ctx.Pipe(duplex=False)
         self._frames = ctx.Queue(maxsize=2000)
-        from app.runtime.engine import RobotStateBuffer
+        from app.runtime.state_buffer import RobotStateBuffer
         from app.robot.model import RobotModel
 
         self.robot = RobotModel()

@@ -1,4 +1,8 @@
-"""The run report (DESIGN §5): accumulated tick by tick, cheap enough for every tick."""
+"""The run report (DESIGN §5): accumulated tick by tick, cheap enough for every tick.
+
+:class:`RegionCounter` is the one place regions (eq 25) are counted — time in each and switches
+between them — for the engine's report and the paper's simulations alike (:func:`region_stats`).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +20,32 @@ REPORT_FIELDS = (
     "max_joint_speed_ratio", "max_joint_accel_ratio", "clearance_below_half_dbar_s", "ssm_violation_s",
     "min_ssm_margin_m", "saturated_ticks", "streamer_clipped_steps",
 )
+
+
+class RegionCounter:
+    """Ticks in each region (index into app.control.regions.REGIONS) and switches between them."""
+
+    def __init__(self):
+        self.ticks = [0] * len(REGIONS)
+        self.switches = 0
+        self._last = None
+
+    def add(self, region_index: int) -> None:
+        self.ticks[region_index] += 1
+        if self._last is not None and region_index != self._last:
+            self.switches += 1
+        self._last = region_index
+
+    def time_s(self, dt_s: float) -> dict[str, float]:
+        return {name: self.ticks[i] * dt_s for i, name in enumerate(REGIONS)}
+
+
+def region_stats(region_idx, dt_s: float) -> tuple[dict[str, float], int]:
+    """Time in each region [s] and the number of switches, of a sampled region sequence."""
+    c = RegionCounter()
+    for r in np.asarray(region_idx).tolist():
+        c.add(int(r))
+    return c.time_s(dt_s), c.switches
 
 
 class ReportAccumulator:
@@ -40,9 +70,7 @@ class ReportAccumulator:
         self.collisions = 0
         self._in_contact = False
         self.max_risk_norm = 0.0
-        self.region_ticks = [0, 0, 0, 0]
-        self.region_switches = 0
-        self._last_region = None
+        self.regions = RegionCounter()
         self._err2 = 0.0
         self._err_n = 0
         self.max_tracking_error_m = 0.0
@@ -91,10 +119,7 @@ class ReportAccumulator:
         self._in_contact = contact
         if rn > self.max_risk_norm:
             self.max_risk_norm = rn
-        self.region_ticks[region_index] += 1
-        if self._last_region is not None and region_index != self._last_region:
-            self.region_switches += 1
-        self._last_region = region_index
+        self.regions.add(region_index)
         if err == err:  # not NaN
             self._err2 += err * err
             self._err_n += 1
@@ -117,8 +142,8 @@ class ReportAccumulator:
             "min_distance_m": fin(self.min_distance_m),
             "collisions": self.collisions,
             "max_risk_norm": self.max_risk_norm,
-            "time_in_region_s": {name: self.region_ticks[i] * self.dt_s for i, name in enumerate(REGIONS)},
-            "region_switches": self.region_switches,
+            "time_in_region_s": self.regions.time_s(self.dt_s),
+            "region_switches": self.regions.switches,
             "tracking_error_rms_m": math.sqrt(self._err2 / self._err_n) if self._err_n else 0.0,
             "max_tracking_error_m": self.max_tracking_error_m,
             "max_joint_speed_rad_s": self.max_joint_speed,

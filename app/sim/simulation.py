@@ -1,4 +1,5 @@
-"""Deterministic kinematic simulation: the controller tick in closed loop with the double integrator.
+"""Deterministic kinematic simulation: the controller tick in closed loop with the double integrator
+(the loop itself is app.sim.closed_loop's, the one the engine runs too).
 
 Everything is a function of the initial state, the scripted obstacles, the parameters and dt, so
 two runs with the same inputs give the same trajectory bit for bit.
@@ -10,9 +11,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.control.regions import REGION_INDEX, REGIONS
+from app.control.regions import REGION_INDEX
 from app.control.tick import ControlTick
-from app.sim.integrator import integrate
+from app.sim.closed_loop import ClosedLoop
+from app.sim.report import region_stats  # noqa: F401  (the paper's figures count regions here)
 
 
 @dataclass
@@ -51,14 +53,16 @@ class Simulation:
         self.k = 0
         self.with_sigma_r = with_sigma_r
         robot = tick.robot
-        self._q_min, self._q_max = robot.q_min_rad, robot.q_max_rad
+        lim = tick.limits
+        q_min, q_max = (robot.q_min_rad, robot.q_max_rad) if lim is None else (lim.q_min_rad, lim.q_max_rad)
+        self._loop = ClosedLoop(tick, self.dt_s, q_min, q_max)
 
     def step(self):
-        res = self.tick(self.q, self.qd, self.obstacles(self.t_s), self.t_s, self.dt_s)
-        self.q, self.qd = integrate(self.q, self.qd, res.qdd_rad_s2, self.dt_s, self._q_min, self._q_max)
+        st = self._loop.step(self.q, self.qd, self.obstacles(self.t_s), self.t_s, 1.0)  # the task on sim time
+        self.q, self.qd = st.q, st.qd
         self.k += 1
         self.t_s = self.k * self.dt_s
-        return res
+        return st.res
 
     def run(self, duration_s: float, every: int = 1) -> Trace:
         tr = Trace()
@@ -97,11 +101,3 @@ class Simulation:
             else:
                 tr.sigma_r_min.append(np.nan)
         return tr
-
-
-def region_stats(region_idx: np.ndarray, dt_s: float) -> tuple[dict[str, float], int]:
-    """Time in each region [s] and the number of switches between regions."""
-    region_idx = np.asarray(region_idx)
-    times = {name: float(np.count_nonzero(region_idx == i) * dt_s) for i, name in enumerate(REGIONS)}
-    switches = int(np.count_nonzero(np.diff(region_idx))) if region_idx.size > 1 else 0
-    return times, switches

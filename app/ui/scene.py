@@ -352,9 +352,10 @@ def pair_risks(active, labels, robot_index: dict, n_human: int, n_robot: int):
     capsule (NaN = none active), the risk directions (witness point to witness point, with their
     colours) and the highest-risk pair ``(r, x_robot, x_other, name)`` or None.
 
-    Pair names: ``link5#0~body1:WristRight-HandRight`` (a person's bone, matched against the
-    snapshot's ``human.labels``; older engines wrote ``~obstacle<j>``), ``link3#0~link6#0`` (self),
-    ``elbow:upper_limit`` (a joint limit: no witness points)."""
+    Each row is an :class:`app.runtime.contracts.ActivePair` in its wire form: ``robot_capsule``
+    (``link5#0``), ``other`` (a person's bone, matched against the snapshot's ``human.labels``, or
+    ``obstacle<j>``; another robot capsule for a self pair; ``upper_limit`` for a joint limit, which
+    has no witness points) and ``kind``. No label is parsed."""
     label_index = {str(lb): i for i, lb in enumerate(labels)}
     risk_h = np.full(n_human, np.nan)
     risk_r = np.full(n_robot, np.nan)
@@ -364,8 +365,9 @@ def pair_risks(active, labels, robot_index: dict, n_human: int, n_robot: int):
         r = row.get("r")
         if r is None:
             continue
-        robot_name, sep, other = str(row.get("pair", "")).partition("~")
-        if sep:
+        kind = row.get("kind", 0)
+        robot_name, other = row.get("robot_capsule"), row.get("other")
+        if kind in (0, 1):
             i = robot_index.get(robot_name)
             if i is not None:
                 risk_r[i] = np.fmax(risk_r[i], r)
@@ -373,7 +375,7 @@ def pair_risks(active, labels, robot_index: dict, n_human: int, n_robot: int):
             if j is None:
                 m = _OBSTACLE_RE.match(other)
                 j = int(m.group(1)) if m else None
-            if j is not None and j < n_human and row.get("kind", 0) == 0:
+            if j is not None and j < n_human and kind == 0:
                 risk_h[j] = np.fmax(risk_h[j], r)
             else:
                 i = robot_index.get(other)
