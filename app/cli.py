@@ -46,13 +46,18 @@ def _cmd_bench_loop(args) -> int:
     """The live loop as serve runs it (app.bench_loop): 3 clients on /api/state, --ui a browser too."""
     from app.bench_loop import find_max_rate, format_loop_report, format_max_rate, run_loop_bench
 
+    import contextlib
+
     log = (lambda msg: print(msg, file=sys.stderr)) if not args.json else None
-    if args.find_max_rate:
-        res = find_max_rate(args.seconds, ui=args.ui, kernel_ticks=args.ticks, log=log)
-        print(json.dumps(res, indent=2) if args.json else format_max_rate(res))
-        return 0
-    res = run_loop_bench(args.seconds, args.rate, ui=args.ui, kernel_ticks=args.ticks, log=log)
-    print(json.dumps(res, indent=2) if args.json else format_loop_report(res))
+    with contextlib.redirect_stdout(sys.stderr):  # stdout is the result only (viser prints a banner)
+        if args.find_max_rate:
+            res = find_max_rate(args.seconds, ui=args.ui, kernel_ticks=args.ticks, log=log)
+        else:
+            res = run_loop_bench(args.seconds, args.rate, ui=args.ui, kernel_ticks=args.ticks, log=log)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(format_max_rate(res) if args.find_max_rate else format_loop_report(res))
     return 0
 
 
