@@ -83,14 +83,14 @@ def execute(d, cmd: str, arg: int | None) -> str | None:
     q = _QUERIES.get(cmd)
     if q is not None:
         return q(d)
-    if cmd == "EN":
+    if cmd in _SETTINGS:
+        setattr(d, _SETTINGS[cmd], arg)
+    elif cmd == "EN":
         d.enabled = True
         d.vel = 0.0
     elif cmd == "DI":
         d.enabled = False
         d.vel = 0.0
-    elif cmd == "LA":
-        d.target = arg
     elif cmd == "LR":
         d.target = int(d.target + arg)
     elif cmd == "M":
@@ -110,12 +110,6 @@ def execute(d, cmd: str, arg: int | None) -> str | None:
         d.target = d.active_target = int(d.pos)
     elif cmd == "NP":
         d.notify_pending = True
-    elif cmd == "SP":
-        d.sp_rpm = arg
-    elif cmd == "AC":
-        d.ac = arg
-    elif cmd == "DEC":
-        d.dec = arg
     elif cmd == "LL":
         if arg == 0:
             return ERR_INVALID
@@ -127,21 +121,13 @@ def execute(d, cmd: str, arg: int | None) -> str | None:
         if arg not in (0, 1):
             return ERR_INVALID
         d.limits_active = bool(arg)
-    elif cmd == "LPC":
-        d.peak_current_ma = arg
-    elif cmd == "LCC":
-        d.cont_current_ma = arg
     elif cmd == "ANSW":
         d.answer_mode = arg
         ok = OK if arg == 2 else None
-    elif cmd == "NODEADR":
-        d.address = arg
     elif cmd == "BAUD":
         if arg not in BAUD_RATES:
             return ERR_INVALID
         d.baud = arg
-    elif cmd == "ENCRES":
-        d.encres = arg
     elif cmd in ("EEPSAV", "SAVE"):
         return EEPROM_DONE
     return ok
@@ -157,6 +143,9 @@ _COMMANDS: dict[str, tuple[str, int | None, int | None]] = {
     "NODEADR": ("req", 0, 255), "BAUD": ("req", 600, 115200), "ENCRES": ("req", 1, 65535),
     "EEPSAV": ("none", None, None), "SAVE": ("none", None, None),
 }
+# commands that only store their argument: command -> the drive's attribute
+_SETTINGS = {"LA": "target", "SP": "sp_rpm", "AC": "ac", "DEC": "dec", "LPC": "peak_current_ma", "LCC": "cont_current_ma",
+             "NODEADR": "address", "ENCRES": "encres"}
 _QUERIES = {
     "POS": lambda d: str(d.position_counts), "TPOS": lambda d: str(d.target), "GN": lambda d: str(int(round(d.velocity_rpm))),
     "GV": lambda d: str(int(round(d.v_target * 60.0 / d.encres))), "GRC": lambda d: str(int(round(d.current_ma))),

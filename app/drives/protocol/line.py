@@ -235,14 +235,7 @@ class McdcLine:
     def drain(self) -> list[str]:
         """Everything received but not asked for (non-blocking): complete lines are returned,
         noise and incomplete fragments are dropped. Called before each command."""
-        while self._read_available(0.0):
-            pass
-        lines = []
-        line = self._pop_line()
-        while line is not None:
-            if line:
-                lines.append(line)
-            line = self._pop_line()
+        lines = self.poll_lines()
         if self._buf:  # an unterminated fragment before our command: stray bytes
             self.noise_bytes += len(self._buf)
             self._buf.clear()
