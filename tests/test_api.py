@@ -81,6 +81,7 @@ def test_scenarios_and_run(client, server):
     client.run("start")
 
 
+@pytest.mark.realtime
 def test_skeleton_post_valid_and_malformed(client, server):
     eng = server[0]
     before = eng.rejects.total
@@ -114,6 +115,7 @@ def test_skeleton_post_counts_accepted_and_refuses_stale_stamps(client, server):
     assert eng.rejects.count("duplicate_t") + eng.rejects.count("out_of_order") == dup0 + 2
 
 
+@pytest.mark.realtime
 def test_recordings_and_replay(client, server, tmp_path):
     from app.runtime.replay import replay
 
@@ -145,6 +147,7 @@ def test_report_and_drives(client):
     assert client.drives_action("estop")["armed"] is False
 
 
+@pytest.mark.realtime
 def test_token_required_beyond_loopback(tmp_path):
     eng = Engine(EngineConfig(rate_hz=200, realtime=False, scenario="walkby", source="sim:walkby"))
     api = ApiServer(create_app(eng, tmp_path, token="s3cret"), "127.0.0.1", 0).start()
@@ -160,6 +163,7 @@ def test_token_required_beyond_loopback(tmp_path):
         api.stop()
 
 
+@pytest.mark.realtime
 def test_busy_port_is_reported():
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
@@ -175,6 +179,7 @@ def test_busy_port_is_reported():
         s.close()
 
 
+@pytest.mark.realtime
 def test_engine_in_its_own_process_behind_the_api(tmp_path):
     from app.runtime.process import EngineProcess
 
@@ -206,6 +211,7 @@ def test_engine_in_its_own_process_behind_the_api(tmp_path):
     assert replay(tmp_path / "proc.mcap").identical
 
 
+@pytest.mark.realtime
 def test_serve_command_starts_and_stops_cleanly(tmp_path):
     import os
     import signal

@@ -13,6 +13,8 @@ from app.drives.config import DrivesConfig
 from app.drives.emulator import DriveEmulator, EmulatedDrive, PortSpec
 from app.drives.protocol import DriveTimeout, McdcDrive, open_port
 
+pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
+
 ENC = 2048
 
 

@@ -103,6 +103,7 @@ def test_node_addressing_on_a_shared_line(emu):
     assert drives[1].position() == 0  # the line is still in step
 
 
+@pytest.mark.realtime
 def test_broadcast_reaches_every_drive_and_collides_when_they_all_answer(emu):
     ser = emu.open(1)
     drives = [McdcDrive(ser, n, 0.5) for n in (1, 2, 3)]
@@ -138,6 +139,7 @@ def test_a_mute_drive_times_out_quickly(emu):
     assert d.position() == 1234
 
 
+@pytest.mark.realtime
 def test_noise_and_stray_lines_are_tolerated(emu):
     d = single(emu)
     emu.drive(0).garbage = True  # noise lines and noise bytes before every answer
@@ -168,6 +170,7 @@ def test_connect_accepts_a_drive_already_in_answ2(emu):
     assert d.enable() == ""
 
 
+@pytest.mark.realtime
 def test_a_vanished_port_raises_port_lost(emu):
     d = single(emu)
     assert d.position() == 1234

@@ -14,6 +14,8 @@ from app.drives.config import DrivesConfig, JointLimits, StreamConfig
 from tests.test_drives_streamer import (JOINTS, TestClock, armed_rig, assert_safe_stop, base, no_rearm, rig,  # noqa: F401
                                         stopped, wait_for)
 
+pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
+
 THREE = ("shoulder_yaw", "elbow", "wrist_pitch")  # three ports, one drive each
 
 

@@ -15,6 +15,8 @@ from app.drives.streamer import DriveArmError, DriveStreamer
 from app.errors import ConfigError, ParamError, RiskspaceError
 from app.robot.dh import load_dh
 
+pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
+
 JOINTS = [j.name for j in load_dh().joints]
 Q_MIN = np.array([j.q_min_rad for j in load_dh().joints])
 Q_MAX = np.array([j.q_max_rad for j in load_dh().joints])

@@ -142,6 +142,7 @@ def test_step_is_bounded():
     assert eng.run_action("step", 10)["tick"] == 10
 
 
+@pytest.mark.realtime
 def test_accepted_counts_frames_of_a_live_source_with_the_loop_in_its_own_process():
     """Issue 9: `rejected.accepted` stayed 0 while frames arrived (the sources count in the server
     process, the snapshot came from the loop process's counter)."""
@@ -190,3 +191,15 @@ def test_the_loop_answers_commands_while_stepping():
         assert eng.params["sigma_thre"] == 0.02
     finally:
         eng.stop()
+
+
+def test_both_engines_implement_the_engine_handle():
+    from app.runtime.contracts import EngineHandle
+    from app.runtime.process import EngineProcess
+
+    eng = Engine(EngineConfig(realtime=False, scenario="exp2"))
+    assert isinstance(eng, EngineHandle)
+    missing = [n for n in ("loop_alive", "snapshot", "robot_state", "sync_to", "push_frame", "set_params", "run_action",
+                           "load_scenario", "start_recording", "stop_recording", "recording_status", "report", "stop")
+               if not hasattr(EngineProcess, n)]
+    assert not missing

@@ -118,6 +118,7 @@ def test_record_replay_is_bit_for_bit(tmp_path):
     assert what_if.max_state_diff_rad > 0 and not what_if.identical
 
 
+@pytest.mark.realtime
 def test_recording_survives_kill_9(tmp_path):
     """A recorder process killed hard: the file reads up to at most the last 0.2 s."""
     path = tmp_path / "killed.mcap"
@@ -163,6 +164,7 @@ def test_full_disk_at_start_is_a_clear_error():
     assert eng.k == 10
 
 
+@pytest.mark.realtime
 def test_full_disk_stops_the_recording_not_the_loop(tmp_path):
     import errno
 
@@ -206,6 +208,7 @@ def test_recorder_refuses_bad_paths(tmp_path):
         eng.stop_recording()
 
 
+@pytest.mark.realtime
 def test_loop_thread_applies_changes_between_ticks():
     eng = Engine(EngineConfig(rate_hz=1000, realtime=True, scenario="walkby", source="sim:walkby"))
     eng.start()
@@ -240,6 +243,7 @@ def test_cli_record_and_replay(tmp_path, capsys):
     assert main(["replay", str(run), "--quiet", "--set", "dbar_C_m=7"]) == 2  # out of range: clear error
 
 
+@pytest.mark.realtime
 def test_recorder_flushes_every_0_2_s(tmp_path):
     path = tmp_path / "f.mcap"
     rec = Recorder(path)

@@ -21,6 +21,8 @@ from viser import _messages as vm
 from app.api.server import ApiServer, create_app
 from app.runtime.engine import Engine, EngineConfig
 
+pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
+
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 TOKEN = "t0ken-for-tests"
 

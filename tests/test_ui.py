@@ -20,6 +20,8 @@ from app.ui.plots import History
 from app.ui.scene import capsule_instances, pair_risks, quat_z_to, risk_rgb, srgb_to_linear
 from app.ui.status import badge_html, status_html
 
+pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
+
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]

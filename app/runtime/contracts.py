@@ -5,6 +5,7 @@ the process boundary and the HTTP API."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -72,3 +73,40 @@ def active_pairs(robot, tab, risk, obstacle_labels) -> list[ActivePair]:
 
 def _pt(x):
     return None if not np.all(np.isfinite(x)) else tuple(float(v) for v in x)
+
+
+@runtime_checkable
+class EngineHandle(Protocol):
+    """What the API, the UI, the drives and the CLI use of an engine: implemented by the
+    in-process :class:`~app.runtime.engine.Engine` and the out-of-process
+    :class:`~app.runtime.process.EngineProcess` alike (tests/test_headless.py checks both)."""
+
+    params: dict
+    rejects: object  # app.skeleton.format.RejectCounter: the sources count into it
+
+    @property
+    def loop_alive(self) -> bool: ...
+
+    def snapshot(self) -> dict: ...  # the newest snapshot of one tick (app.runtime.publisher)
+
+    def robot_state(self) -> dict: ...  # RobotState's wire form plus the buffer's sequence number
+
+    def sync_to(self, q_rad) -> dict: ...
+
+    def push_frame(self, frame, source: str = "api") -> None: ...
+
+    def set_params(self, changes: dict) -> dict: ...
+
+    def run_action(self, action: str, steps: int | None = None) -> dict: ...
+
+    def load_scenario(self, name: str) -> dict: ...
+
+    def start_recording(self, path) -> dict: ...
+
+    def stop_recording(self) -> dict: ...
+
+    def recording_status(self) -> dict: ...
+
+    def report(self) -> dict: ...
+
+    def stop(self) -> None: ...

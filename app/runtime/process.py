@@ -28,19 +28,31 @@ _SNAPSHOT_PERIOD_S = 1.0 / 30.0
 
 def _realtime_priority() -> str:
     """Ask the OS to run the loop before the web threads: SCHED_FIFO if allowed (root or
-    CAP_SYS_NICE), else a better nice level, else nothing. Returns what it got."""
+    CAP_SYS_NICE), else a better nice level, else nothing; and pin it to the last CPU (the web
+    servers and the drives keep the others) where there is more than one and it is allowed.
+    Returns what it got, in words (shown in the state's ``loop.priority``)."""
     import os
 
+    got = []
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        return "SCHED_FIFO"
+        got.append("SCHED_FIFO")
     except (AttributeError, OSError, PermissionError):
-        pass
+        try:
+            os.nice(-10)
+            got.append("nice -10 (SCHED_FIFO not permitted: run as root or grant CAP_SYS_NICE)")
+        except (AttributeError, OSError, PermissionError):
+            got.append("normal priority (neither SCHED_FIFO nor nice permitted)")
     try:
-        os.nice(-10)
-        return "nice -10"
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, {cpus[-1]})
+            got.append(f"pinned to CPU {cpus[-1]}")
+        else:
+            got.append("one CPU: not pinned")
     except (AttributeError, OSError, PermissionError):
-        return "normal"
+        got.append("CPU affinity not permitted")
+    return ", ".join(got)
 
 
 def _child_main(config, params, cmd, snap_out, frames, state_buf):
