@@ -326,6 +326,30 @@ class McdcHardware:
         first = [(a, "LA", a.counts_cmd) for a in ln.axes] + [(None, "M", None)]  # silent, one broadcast M
         return [first + reads[:1], *[[r] for r in reads[1:]]]
 
+    def joint_status(self) -> list[dict]:
+        """Per drive of the file: its settings and, once opened, its interfaces and counters
+        (JSON-able; the caller holds :attr:`lock`)."""
+        axes = {a.cfg.joint: a for a in self.axes}
+        joints = []
+        for d in self.config.drives:
+            a = axes.get(d.joint)
+            j = {"joint": d.joint, "joint_index": d.joint_index, "port": d.port, "node": d.node,
+                 "offset_counts": d.offset_counts, "sign": d.sign, "counts_per_rad": d.counts_per_rad,
+                 "min_rad": d.min_rad, "max_rad": d.max_rad, "max_speed_rad_s": d.max_speed_rad_s,
+                 "max_following_error_rad": d.max_following_error_rad, "disable_on_stop": d.disable_on_stop,
+                 "sp_rpm": d.sp_rpm, "ac_per_s2": d.ac_per_s2, "dec_per_s2": d.dec_per_s2,
+                 "commanded_rad": None, "commanded_counts": None, "measured_rad": None, "measured_counts": None,
+                 "measured_age_s": None, "following_error_rad": None, "status": None, "commands_sent": None,
+                 "clipped_steps": 0, "position_clipped_steps": 0}
+            if a is not None:
+                j.update(commanded_rad=a.q_cmd, commanded_counts=a.counts_cmd,
+                         measured_rad=a.q_meas, measured_counts=a.counts_meas,
+                         measured_age_s=None if a.meas_t is None else self.clock() - a.meas_t,
+                         following_error_rad=a.ferr, status=a.status.as_dict() if a.status else None,
+                         commands_sent=dict(a.sent), clipped_steps=a.clipped, position_clipped_steps=a.pos_clipped)
+            joints.append(j)
+        return joints
+
     # ------------------------------------------------------------------------------ on_deactivate
     def open_for_stop(self):
         """Open what can be opened, to stop drives that are not armed (an estop when disarmed)."""

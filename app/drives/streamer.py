@@ -344,28 +344,8 @@ class DriveStreamer:
         with self._pub:
             periods = np.array(self._periods, dtype=float)
             late = np.array(self._late, dtype=float)
-            axes = {a.cfg.joint: a for a in self.hw.axes}
-            joints = []
-            totals = {"LA": 0, "M": 0, "POS": 0, "OST": 0}
-            for d in cfg.drives:
-                a = axes.get(d.joint)
-                j = {"joint": d.joint, "joint_index": d.joint_index, "port": d.port, "node": d.node,
-                     "offset_counts": d.offset_counts, "sign": d.sign, "counts_per_rad": d.counts_per_rad,
-                     "min_rad": d.min_rad, "max_rad": d.max_rad, "max_speed_rad_s": d.max_speed_rad_s,
-                     "max_following_error_rad": d.max_following_error_rad, "disable_on_stop": d.disable_on_stop,
-                     "sp_rpm": d.sp_rpm, "ac_per_s2": d.ac_per_s2, "dec_per_s2": d.dec_per_s2,
-                     "commanded_rad": None, "commanded_counts": None, "measured_rad": None, "measured_counts": None,
-                     "measured_age_s": None, "following_error_rad": None, "status": None, "commands_sent": None,
-                     "clipped_steps": 0, "position_clipped_steps": 0}
-                if a is not None:
-                    j.update(commanded_rad=a.q_cmd, commanded_counts=a.counts_cmd,
-                             measured_rad=a.q_meas, measured_counts=a.counts_meas,
-                             measured_age_s=None if a.meas_t is None else self._clock() - a.meas_t,
-                             following_error_rad=a.ferr, status=a.status.as_dict() if a.status else None,
-                             commands_sent=dict(a.sent), clipped_steps=a.clipped, position_clipped_steps=a.pos_clipped)
-                    for k in totals:
-                        totals[k] += a.sent[k]
-                joints.append(j)
+            joints = self.hw.joint_status()
+            totals = {k: sum((j["commands_sent"] or {}).get(k, 0) for j in joints) for k in ("LA", "M", "POS", "OST")}
             lines = {ln.port: ln for ln in self.hw.lines}
             ports = []
             for p in self.bandwidth.ports:
