@@ -81,7 +81,7 @@ def _engine_from_args(args, realtime: bool, process: bool = False):
 
         limits = tuple(tuple(map(float, a)) for a in DrivesConfig.load(Path(args.drives)).joint_limits(missing="nan"))
     cfg = EngineConfig(rate_hz=args.rate, realtime=realtime, seed=args.seed, scenario=scenario, source=source,
-                       camera_T_robot=camera, stale_after_s=args.stale_after, noise_m=args.noise, latency_s=args.latency,
+                       T_robot_camera=camera, stale_after_s=args.stale_after, noise_m=args.noise, latency_s=args.latency,
                        joint_limits=limits)
     if process:  # the live loop gets its own interpreter (see app.runtime.process)
         from app.runtime.process import EngineProcess
@@ -241,7 +241,7 @@ def _cmd_evaluate(args) -> int:
 
         camera = load_extrinsics(Path(args.camera))
     result = evaluate(motions, parse_controllers(args.controllers), args.task, overrides, jobs=args.jobs,
-                      rate_hz=args.rate, progress=not args.quiet, camera_T_robot=camera)
+                      rate_hz=args.rate, progress=not args.quiet, T_robot_camera=camera)
     paths = write_outputs(result, args.out)
     print(paths["md"].read_text())
     print(f"wrote {paths['json']}, {paths['md']}, {paths['png']} ({time.perf_counter() - t0:.1f} s)")

@@ -66,16 +66,16 @@ class RunResult:
 
 # ------------------------------------------------------------------------------ one run
 def run_motion(motion, controller: str, task: str, overrides: dict | None = None, rate_hz: float = 1000.0,
-               camera_T_robot=None):
+               T_robot_camera=None):
     """Run one motion with one controller headless; returns a :class:`RunResult`."""
     from app.runtime.engine import Engine, EngineConfig
     from app.runtime.schedule import FrameSchedule
 
     params = dict(overrides or {})
     params.update(controller=controller, task=task)
-    cam = None if camera_T_robot is None else tuple(map(tuple, np.asarray(camera_T_robot, float).tolist()))
+    cam = None if T_robot_camera is None else tuple(map(tuple, np.asarray(T_robot_camera, float).tolist()))
     eng = Engine(EngineConfig(rate_hz=rate_hz, realtime=False, scenario=None, source=f"motion:{motion.name}",
-                              autostart=True, camera_T_robot=cam), params)
+                              autostart=True, T_robot_camera=cam), params)
     eng.set_schedule(FrameSchedule.from_frames(motion.frames, eng.dt_s, 0, f"motion:{motion.name}", eng.rejects))
     n = int(round(motion.duration_s * rate_hz)) + 1
     ts, cs = [], []
@@ -101,14 +101,14 @@ def _motion_job(args):
     from app.sim.avoidability import analyse_motion
 
     p = P.apply_changes(P.defaults(), {**overrides, "task": task})
-    av = analyse_motion(motion, dbar_C_m=p["dbar_C_m"], dbar_J_deg=p["dbar_J_deg"], task=task, camera_T_robot=cam)
+    av = analyse_motion(motion, dbar_C_m=p["dbar_C_m"], dbar_J_deg=p["dbar_J_deg"], task=task, T_robot_camera=cam)
     runs = [run_motion(motion, c, task, overrides, rate_hz, cam) for c in controllers]
     return motion.name, av, runs
 
 
 # ------------------------------------------------------------------------------ the battery
 def evaluate(motions, controllers=None, task: str = "triangle", overrides: dict | None = None, jobs: int = 1,
-             rate_hz: float = 1000.0, progress: bool = True, camera_T_robot=None) -> dict:
+             rate_hz: float = 1000.0, progress: bool = True, T_robot_camera=None) -> dict:
     """Run the battery; returns ``{"summary": dict (what summary.json holds), "traces": {...},
     "avoidability": {...}}``."""
     from app.runtime import params as P
@@ -126,7 +126,7 @@ def evaluate(motions, controllers=None, task: str = "triangle", overrides: dict 
     if len(set(names)) != len(names):
         raise ParamError("motions", "motion names must be unique")
     jobs = max(1, int(jobs))
-    cam = None if camera_T_robot is None else np.asarray(camera_T_robot, float)
+    cam = None if T_robot_camera is None else np.asarray(T_robot_camera, float)
     work = [(m, controllers, task, overrides, rate_hz, cam) for m in motions]
     results = {}
     from tqdm import tqdm

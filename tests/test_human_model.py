@@ -86,13 +86,13 @@ def test_camera_frame_is_transformed_into_the_robot_frame():
     T = _random_rigid(rng)  # robot <- camera
     J_robot = _person()
     J_cam = (J_robot - T[:3, 3]) @ T[:3, :3]  # inverse transform: p_c = R^T (p_r - t)
-    m = HumanModel(camera_T_robot=T)
+    m = HumanModel(T_robot_camera=T)
     o = m.update(_frame([(1, J_cam * 1000, None)], units="mm", frame="camera"), 0.0)
     ref = joints_to_capsules(J_robot)
     np.testing.assert_allclose(o.a_m, ref.a_m, atol=1e-9)
     np.testing.assert_allclose(o.b_m, ref.b_m, atol=1e-9)
     # robot-frame frames ignore the extrinsics
-    o2 = HumanModel(camera_T_robot=T).update(_frame([(1, J_robot, None)], frame="robot"), 0.0)
+    o2 = HumanModel(T_robot_camera=T).update(_frame([(1, J_robot, None)], frame="robot"), 0.0)
     np.testing.assert_allclose(o2.a_m, ref.a_m, atol=1e-12)
 
 
@@ -100,14 +100,14 @@ def test_camera_frame_without_extrinsics_is_refused():
     m = HumanModel()
     with pytest.raises(FrameError) as ei:
         m.update(_frame([(1, _person(), None)], frame="camera"), 0.0)
-    assert ei.value.reason == "frame" and "camera_T_robot" in str(ei.value)
+    assert ei.value.reason == "frame" and "T_robot_camera" in str(ei.value)
     assert m.status(0.0)["stale"] and m.obstacles().count == 0
 
 
 def test_velocities_are_rotated_into_the_robot_frame():
     T = np.eye(4)
     T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 deg about z
-    m = HumanModel(camera_T_robot=T)
+    m = HumanModel(T_robot_camera=T)
     v_cam = np.array([0.5, 0.0, 0.0])
     for k in range(60):
         t = k / 30
@@ -352,8 +352,8 @@ def test_staleness_transitions():
 
 def test_constructor_params_are_validated():
     bad = [
-        ({"camera_T_robot": np.eye(3)}, "camera_T_robot"),
-        ({"camera_T_robot": np.diag([2.0, 1, 1, 1])}, "camera_T_robot"),
+        ({"T_robot_camera": np.eye(3)}, "T_robot_camera"),
+        ({"T_robot_camera": np.diag([2.0, 1, 1, 1])}, "T_robot_camera"),
         ({"radii_m": {"tail": 0.1}}, "radii_m['tail']"),
         ({"radii_m": {"hand": -0.1}}, "radii_m['hand']"),
         ({"radii_m": [0.1]}, "radii_m"),

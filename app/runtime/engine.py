@@ -68,7 +68,7 @@ class EngineConfig:
     scenario: str | None = "exp2"  # simulated person, or None for a live source
     source: str = "sim:exp2"  # description only (the CLI spec)
     stale_after_s: float = 0.2
-    camera_T_robot: tuple | None = None  # 4x4 robot <- camera, as nested tuples
+    T_robot_camera: tuple | None = None  # 4x4 robot <- camera, as nested tuples
     autostart: bool = True
     noise_m: float = 0.0  # simulated sensor: Gaussian joint noise [m]
     latency_s: float = 0.0  # simulated sensor: the frame at t shows the pose at t - latency
@@ -125,8 +125,8 @@ class Engine:
 
     # ------------------------------------------------------------------ construction helpers
     def _build_human_model(self):
-        T = None if self.config.camera_T_robot is None else np.asarray(self.config.camera_T_robot, float)
-        self.human = HumanModel(camera_T_robot=T, stale_after_s=self.config.stale_after_s)
+        T = None if self.config.T_robot_camera is None else np.asarray(self.config.T_robot_camera, float)
+        self.human = HumanModel(T_robot_camera=T, stale_after_s=self.config.stale_after_s)
         self._obstacles = ObstacleCapsules.empty()
         if getattr(self, "_worker", None) is not None:
             self._worker.human = self.human
@@ -530,7 +530,7 @@ class Engine:
             "scenario": self.scenario_name,
             "source": self.config.source,
             "stale_after_s": self.config.stale_after_s,
-            "camera_T_robot": self.config.camera_T_robot,
+            "T_robot_camera": self.config.T_robot_camera,
             "params": dict(self.params),
             "tick": self.k,
             "q": self.q.tolist(),

@@ -35,7 +35,8 @@ def make_engine(rec: RecordingData, overrides: dict | None = None) -> Engine:
     cfg = EngineConfig(
         rate_hz=meta["rate_hz"], realtime=False, seed=meta.get("seed", 0), scenario=None,
         source=f"replay of {meta.get('source')}", stale_after_s=meta.get("stale_after_s", 0.2),
-        camera_T_robot=meta.get("camera_T_robot"), autostart=True, joint_limits=_limits(meta.get("joint_limits")),
+        T_robot_camera=meta.get("T_robot_camera", meta.get("camera_T_robot")),  # older recordings: the old name
+        autostart=True, joint_limits=_limits(meta.get("joint_limits")),
     )
     eng = Engine(cfg, params)
     eng.replaying = True

@@ -102,19 +102,19 @@ class Avoidability:
 
 
 # ------------------------------------------------------------------------------ people
-def _people(frame, camera_T_robot=None):
+def _people(frame, T_robot_camera=None):
     """Bone capsules of every body of a frame: (a (B,3), b (B,3), r (B,), labels), robot frame,
     metres. Bones with a not-tracked end are dropped (as the human model does); camera-frame
-    frames need ``camera_T_robot`` (4x4, robot <- camera)."""
+    frames need ``T_robot_camera`` (4x4, robot <- camera)."""
     scale = 1e-3 if frame.units == "mm" else 1.0
-    if frame.frame == "camera" and camera_T_robot is None:
+    if frame.frame == "camera" and T_robot_camera is None:
         raise ConfigError("avoidability: a camera-frame motion needs the camera->robot extrinsics")
     ia, ib, br, names = _bones(frame.sensor)
     A, B, R, L = [], [], [], []
     for body in frame.bodies:
         j = np.asarray(body.joints, float) * scale
         if frame.frame == "camera":
-            T = np.asarray(camera_T_robot, float)
+            T = np.asarray(T_robot_camera, float)
             j = j @ T[:3, :3].T + T[:3, 3]
         st = np.asarray(body.state)
         keep = (st[ia] != NOT_TRACKED) & (st[ib] != NOT_TRACKED)
@@ -210,7 +210,7 @@ def nominal_q(task: str, t_s: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ the analysis
 def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: str = "triangle",
-            camera_T_robot=None) -> Avoidability:
+            T_robot_camera=None) -> Avoidability:
     """Avoidability of a motion (a sequence of ``SkeletonFrame`` in time order; use the
     noise-free ``Motion.reference_frames``). See the module docstring for the rule."""
     arm = _arm()
@@ -218,7 +218,7 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
     margin = 0.5 * float(dbar_C_m)
     frames = [f for f in frames]
     times = np.array([f.t_s for f in frames], dtype=float)
-    people = [_people(f, camera_T_robot) for f in frames]
+    people = [_people(f, T_robot_camera) for f in frames]
     R = arm.radius
     shoulder = arm.fixed_a[-1] if len(arm.fixed) else np.zeros(3)
 

@@ -85,7 +85,7 @@ def nearest_rigid(T) -> np.ndarray:
     return out
 
 
-def check_rigid(T, field: str = "camera_T_robot") -> np.ndarray:
+def check_rigid(T, field: str = "T_robot_camera") -> np.ndarray:
     """Validated copy of ``T`` (re-orthonormalised); :class:`ParamError` naming ``field`` if not rigid."""
     problem = rigid_problem(T)
     if problem:

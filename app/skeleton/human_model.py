@@ -4,7 +4,7 @@ every tracked person, in the robot frame, with filtered end-point velocities and
 Per frame (:meth:`HumanModel.update`, called by a source thread):
 
 1. units -> metres (``mm`` x 1e-3);
-2. ``frame == "camera"``: ``p_robot = R p_camera + t`` with the 4x4 ``camera_T_robot``
+2. ``frame == "camera"``: ``p_robot = R p_camera + t`` with the 4x4 ``T_robot_camera``
    (robot <- camera, see :mod:`app.skeleton.calibration`); ``"robot"``: as is. A camera-frame
    frame with no extrinsics configured is refused (``FrameError("frame")``) -- guessing the
    identity would put people in the wrong place;
@@ -76,7 +76,7 @@ class HumanModel:
 
     def __init__(
         self,
-        camera_T_robot=None,
+        T_robot_camera=None,
         radii_m: dict[str, float] | None = None,
         inferred_margin_m: float = 0.05,
         stale_after_s: float = 0.2,
@@ -85,13 +85,13 @@ class HumanModel:
         filter_order: int = 3,
         two_point_init: bool = True,
     ):
-        """``camera_T_robot``: 4x4 robot <- camera rigid transform (``p_robot = T p_camera``),
+        """``T_robot_camera``: 4x4 robot <- camera rigid transform (``p_robot = T p_camera``),
         or None to accept only robot-frame frames. ``radii_m``: overrides of
         :data:`DEFAULT_RADII_M` per limb class [m]. ``inferred_margin_m``: added to the radius
         of a bone with an inferred end [m]. ``stale_after_s``: status turns stale after this
         long without a frame [s]. ``tau_s``, ``reset_after_s``, ``filter_order``,
         ``two_point_init``: see :class:`app.skeleton.filter.FilterParams`."""
-        self._T = None if camera_T_robot is None else check_rigid(camera_T_robot, "camera_T_robot")
+        self._T = None if T_robot_camera is None else check_rigid(T_robot_camera, "T_robot_camera")
         if radii_m is not None and not isinstance(radii_m, dict):
             raise ParamError("radii_m", f"must be a dict limb class -> radius [m], got {type(radii_m).__name__}")
         radii = dict(DEFAULT_RADII_M)
@@ -123,7 +123,7 @@ class HumanModel:
         if frame.frame == "camera" and self._T is None:
             raise FrameError(
                 "frame",
-                "frame is 'camera' but this HumanModel has no camera_T_robot extrinsics "
+                "frame is 'camera' but this HumanModel has no T_robot_camera extrinsics "
                 "(run `riskspace calibrate`, or send frame 'robot')",
                 "frame",
             )
