@@ -189,15 +189,15 @@ def exchange_latency(seconds: float = 6.0, *, char_delay: bool = True) -> dict:
     try:
         cfg = DrivesConfig.from_dict(emu.config_dict(stream={"answer_mode": 2, "answer_timeout_ms": 500.0, "loop_watchdog_ms": 500.0}))
         s = DriveStreamer(cfg, BenchEngine())
-        exchange = s._exchange
+        write = s.hw.write
 
-        def timed():
+        def timed(q_cmd):
             t = time.monotonic()
-            r = exchange()
+            r = write(q_cmd)
             lat.append(time.monotonic() - t)
             return r
 
-        s._exchange = timed
+        s.hw.write = timed
         s.arm()
         time.sleep(seconds)
         stop = (s.status()["last_stop"] or {}).get("kind")
