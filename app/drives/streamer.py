@@ -49,15 +49,6 @@ CLIP_TOL_RAD = 1e-9  # a step or position cut by less is round-off, not a clip
 MAX_STEP_PERIODS = 4  # a step may cover the engine's motion of at most this many periods (a late stream)
 
 
-
-OST_EVERY = 10  # every tenth read-back of a drive is its status register
-ARM_TIMEOUT_S = 0.2  # answers during arming (settings, EEPROM reads) may be slower than streaming ones
-STOP_TIMEOUT_S = 0.05  # confirmations of the stop's V0 / DI (they delay nothing: every port already has its V0)
-CLIP_TOL_RAD = 1e-9  # a step or position cut by less is round-off, not a clip
-MAX_STEP_PERIODS = 4  # a step may cover the engine's motion of at most this many periods (a late stream)
-SENT_UNCONFIRMED = "sent (answer mode 1: not confirmed)"
-
-
 def bounded_step(q, q_prev, lo, hi, v_max, dt_s):
     """The streamer's command limit: ``q`` clipped into ``[lo, hi]``, then the step from
     ``q_prev`` cut to ``v_max dt``. Returns ``(q_new, cut, pos_cut)`` with the per-joint flags
