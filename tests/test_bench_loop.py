@@ -15,6 +15,7 @@ from app.bench_loop import KEYS, aggregate
 from app.cli import main
 
 
+@pytest.mark.realtime
 def test_bench_loop_json_has_the_design_keys_and_sane_values(capsys):
     assert main(["bench", "--loop", "--seconds", "2", "--ticks", "1000", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
