@@ -48,12 +48,16 @@ KEYS = ("loop.tick_us_p50", "loop.tick_us_p99", "loop.overrun_ratio", "loop.jitt
 
 
 def _window_ticks() -> int:
-    try:  # the engine is being restructured: fall back to the documented 2000
-        from app.runtime.engine import _LoopStats
+    for mod in ("app.runtime.loop_stats", "app.runtime.engine"):  # the runtime is being restructured
+        try:
+            import importlib
 
-        return int(_LoopStats().compute.maxlen or WINDOW_TICKS)
-    except Exception:  # noqa: BLE001
-        return WINDOW_TICKS
+            m = importlib.import_module(mod)
+            cls = getattr(m, "LoopStats", None) or getattr(m, "_LoopStats")
+            return int(cls().compute.maxlen or WINDOW_TICKS)
+        except Exception:  # noqa: BLE001 - fall back to the documented 2000
+            continue
+    return WINDOW_TICKS
 
 
 class _Poller(threading.Thread):
