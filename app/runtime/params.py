@@ -16,6 +16,7 @@ import numpy as np
 from app.control.impedance import VICParams
 from app.control.ssm import HUMAN_SPEEDS, SSMParams
 from app.errors import ParamError
+from app.ranges import RANGES
 from app.risk.shaping import PHI_PRESETS, PSI_PRESETS
 from app.risk.space import RiskParams
 
@@ -38,25 +39,25 @@ class Spec:
 SPECS: dict[str, Spec] = {
     "controller": Spec("choice", "vic", choices=CONTROLLERS, help="vic: the paper's law (22); tj: transpose-Jacobian (34); vl: velocity level (35)"),
     "task": Spec("choice", "triangle", choices=TASKS, help="triangle: Exp. 1 Cartesian impedance on a triangle; hold: joint impedance at the home pose"),
-    "sigma_thre": Spec("float", 0.01, 1e-6, 1.0, unit="", log=True, help="boundary-layer thickness on the singular values of J (21); paper 0.01"),
-    "k_r": Spec("float", 400.0, 1.0, 1e6, unit="1/s^2", log=True,
+    "sigma_thre": Spec("float", 0.01, *RANGES["sigma_thre"].tune, unit="", log=True, help="boundary-layer thickness on the singular values of J (21); paper 0.01"),
+    "k_r": Spec("float", 400.0, *RANGES["k_r"].tune, unit="1/s^2", log=True,
                 help="risk stiffness (16); default 400 (20 rad/s, critically damped with b_r = 40: a 2 m/s jab is kept out of half the buffer, README Safety); the paper's §4.3: 100"),
-    "b_r": Spec("float", 40.0, 0.1, 1e4, unit="1/s", log=True, help="risk damping (16); default 40 (critically damped with k_r = 400); the paper's §4.3: 20"),
-    "dbar_C_m": Spec("float", 0.25, 0.02, 1.0, unit="m", help="buffer around people, d_C (5); paper 0.25 m"),
-    "dbar_self_m": Spec("float", 0.05, 0.005, 0.3, unit="m", help="buffer between the arm's own links"),
-    "dbar_J_deg": Spec("float", 10.0, 0.5, 60.0, unit="deg", help="buffer before each joint limit, d_J (5); paper 10 deg"),
+    "b_r": Spec("float", 40.0, *RANGES["b_r"].tune, unit="1/s", log=True, help="risk damping (16); default 40 (critically damped with k_r = 400); the paper's §4.3: 20"),
+    "dbar_C_m": Spec("float", 0.25, *RANGES["dbar_C_m"].tune, unit="m", help="buffer around people, d_C (5); paper 0.25 m"),
+    "dbar_self_m": Spec("float", 0.05, *RANGES["dbar_self_m"].tune, unit="m", help="buffer between the arm's own links"),
+    "dbar_J_deg": Spec("float", 10.0, *RANGES["dbar_J_rad"].tune, unit="deg", help="buffer before each joint limit, d_J (5); paper 10 deg"),
     "phi": Spec("choice", "paper", choices=PHI_PRESETS, help="risk transform (3): paper r^3/3 (phi(1) = 1/3) or cubic r^3 (meets (4))"),
     "psi": Spec("choice", "linear", choices=PSI_PRESETS, help="boundary-layer filter (21): linear or smooth"),
-    "qd_thre_rad_s": Spec("float", 10.0, 0.1, 100.0, unit="rad/s", help="speed above which damping grows (33); paper 10 rad/s"),
+    "qd_thre_rad_s": Spec("float", 10.0, *RANGES["qd_thre_rad_s"].tune, unit="rad/s", help="speed above which damping grows (33); paper 10 rad/s"),
     "obstacle_velocity": Spec("bool", True, help="include the person's velocity in rd_+ (paper §3.2 extension)"),
     "K_x": Spec("float", 10.0, 0.0, 1e4, unit="1/s^2", help="Cartesian task stiffness"),
     "B_x": Spec("float", 6.3246, 0.01, 1e3, unit="1/s", help="Cartesian task damping (critically damped with K_x = 10)"),
     "K_q": Spec("float", 25.0, 0.0, 1e4, unit="1/s^2", help="joint task stiffness (task 'hold')"),
     "B_q": Spec("float", 10.0, 0.01, 1e3, unit="1/s", help="joint task damping (task 'hold')"),
     "ssm": Spec("bool", True, help="speed and separation monitoring (ISO/TS 15066 5.5.4): slow the task as the protective separation margin shrinks"),
-    "ssm_reaction_s": Spec("float", 0.1, 0.0, 2.0, unit="s", help="SSM: reaction time T_r (sensor frame + filter + loop)"),
-    "ssm_uncertainty_m": Spec("float", 0.05, 0.0, 1.0, unit="m", help="SSM: C + Z_d + Z_r (intrusion and position uncertainties)"),
-    "ssm_band_m": Spec("float", 0.15, 0.001, 2.0, unit="m", help="SSM: margin over which the task speed goes from full to zero"),
+    "ssm_reaction_s": Spec("float", 0.1, *RANGES["reaction_s"].tune, unit="s", help="SSM: reaction time T_r (sensor frame + filter + loop)"),
+    "ssm_uncertainty_m": Spec("float", 0.05, *RANGES["uncertainty_m"].tune, unit="m", help="SSM: C + Z_d + Z_r (intrusion and position uncertainties)"),
+    "ssm_band_m": Spec("float", 0.15, *RANGES["band_m"].tune, unit="m", help="SSM: margin over which the task speed goes from full to zero"),
     "ssm_human_speed": Spec("choice", "measured", choices=HUMAN_SPEEDS, help="SSM: v_h from the filtered bone speeds, or ISO 13855's 1.6 m/s"),
 }
 
