@@ -35,7 +35,6 @@ import numpy as np
 
 CLIENTS = 3
 POLL_HZ = 30.0
-WINDOW_TICKS = 2000  # app.runtime.engine._LoopStats' window (deque maxlen)
 RATES_HZ = (1000.0, 2000.0, 5000.0, 10000.0, 20000.0)
 MAX_OVERRUN_RATIO = 0.01  # find_max_rate: the highest rate keeping overruns <= 1 %
 TARGET_P50_OVER_KERNEL = 1.3
@@ -48,16 +47,9 @@ KEYS = ("loop.tick_us_p50", "loop.tick_us_p99", "loop.overrun_ratio", "loop.jitt
 
 
 def _window_ticks() -> int:
-    for mod in ("app.runtime.loop_stats", "app.runtime.engine"):  # the runtime is being restructured
-        try:
-            import importlib
+    from app.runtime.loop_stats import LoopStats
 
-            m = importlib.import_module(mod)
-            cls = getattr(m, "LoopStats", None) or getattr(m, "_LoopStats")
-            return int(cls().compute.maxlen or WINDOW_TICKS)
-        except Exception:  # noqa: BLE001 - fall back to the documented 2000
-            continue
-    return WINDOW_TICKS
+    return LoopStats().window
 
 
 class _Poller(threading.Thread):
@@ -98,7 +90,7 @@ class _Poller(threading.Thread):
                     next_t = time.monotonic()
 
 
-def aggregate(loops: list[dict], window_ticks: int = WINDOW_TICKS) -> dict:
+def aggregate(loops: list[dict], window_ticks: int = 2000) -> dict:
     """Whole-run loop figures from the ``loop`` dicts read during the run (oldest first)."""
     if not loops:
         raise ValueError("no loop statistics were read from /api/state")

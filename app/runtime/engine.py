@@ -88,6 +88,7 @@ class Engine:
         self.config = config or EngineConfig()
         self.robot = robot or RobotModel()
         self.dt_s = 1.0 / self.config.rate_hz
+        self._sim_period = max(1, int(round(1.0 / (SKELETON_HZ * self.dt_s))))  # ticks between simulated frames
         self.params = P.apply_changes(P.defaults(), params or {})
         self.limits = JointLimits.of_robot(self.robot)
         if self.config.joint_limits is not None:
@@ -454,6 +455,10 @@ class Engine:
         self.k = k + 1
         self._last_res = res
         self.state_out.write(self.k, self.k * dt, self.q, self.qd, self._stale_braking)
+        if self._worker is not None and self._scenario is not None and k % self._sim_period == 0:
+            # after the tick, not before: the worker's 30 Hz human model then runs while the loop
+            # sleeps instead of delaying this tick (measured with riskspace bench --loop)
+            self._worker.request_sim(self._scenario, t, self._robot_points())
         if self._recorder is not None and k % max(1, int(round(1.0 / (STATE_RECORD_HZ * dt)))) == 0:
             self._record("/state", {"q": self.q.tolist(), "qd": self.qd.tolist(), "region": res.region if res else "S_o"})
         if k % max(1, int(round(1.0 / (SNAPSHOT_HZ * dt)))) == 0:
@@ -471,11 +476,8 @@ class Engine:
         Either way the obstacles are a function of the frame sequence, so replay matches."""
         if self.replaying:
             return
-        period = max(1, int(round(1.0 / (SKELETON_HZ * self.dt_s))))
-        want_sim = self._scenario is not None and self.k % period == 0
-        if self._worker is not None:
-            if want_sim:
-                self._worker.request_sim(self._scenario, t, self._robot_points())
+        want_sim = self._scenario is not None and self.k % self._sim_period == 0
+        if self._worker is not None:  # the simulated person's next frame is asked for after the tick
             for frame, source, obstacles in self._worker.results():
                 self._adopt(frame, source, obstacles)
             return
@@ -509,7 +511,8 @@ class Engine:
         self._last_frame = (frame, source)
         self._frames_applied += 1
         self._last_frame_tick = self.k
-        self._record("/skeleton", {"source": source, "frame": frame.to_json()})
+        if self._recorder is not None:  # the frame's JSON only when something records it
+            self._record("/skeleton", {"source": source, "frame": frame.to_json()})
 
     def _robot_points(self) -> np.ndarray:
         kin = self.robot.kinematics(self.q, self.qd)

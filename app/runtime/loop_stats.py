@@ -4,7 +4,6 @@ paces the real-time loop."""
 from __future__ import annotations
 
 import time
-from collections import deque
 
 import numpy as np
 
@@ -18,20 +17,27 @@ def sleep_until(deadline: float):
 
 
 class LoopStats:
-    """Jitter (tick start vs deadline), compute time and overruns over the last ~2 s."""
+    """Jitter (tick start vs deadline), compute time and overruns over the last ``window`` ticks.
+
+    Two fixed float arrays used as rings: ``add`` is two stores in the loop, and ``summary``
+    (30 Hz, off the loop thread when live) reads them without converting containers."""
 
     def __init__(self, window: int = 2000):
-        self.jitter = deque(maxlen=window)
-        self.compute = deque(maxlen=window)
+        self.window = int(window)
+        self._jitter = np.zeros(self.window)
+        self._compute = np.zeros(self.window)
+        self._i = 0
         self.overruns = 0  # ticks that started a full period late or computed longer than a period
         self.late = 0
         self.long = 0
         self.ticks = 0
 
     def add(self, late_s: float, compute_s: float, period_s: float):
+        i = self._i
+        self._jitter[i] = late_s
+        self._compute[i] = compute_s
+        self._i = i + 1 if i + 1 < self.window else 0
         self.ticks += 1
-        self.jitter.append(late_s)
-        self.compute.append(compute_s)
         late, long = late_s > period_s, compute_s > period_s
         self.late += late
         self.long += long
@@ -39,10 +45,13 @@ class LoopStats:
             self.overruns += 1
 
     def summary(self, rate_hz: float, realtime: bool) -> dict:
-        if not self.compute:
+        n = min(self.ticks, self.window)
+        if n == 0:
             return {"rate_hz": rate_hz, "realtime": realtime, "ticks": 0, "overruns": 0}
-        j = np.abs(np.asarray(self.jitter)) * 1e6
-        c = np.asarray(self.compute) * 1e6
+        j = np.abs(self._jitter[:n]) * 1e6
+        c = self._compute[:n] * 1e6
+        jp = np.percentile(j, (50, 99))
+        cp = np.percentile(c, (50, 99))
         return {
             "rate_hz": rate_hz,
             "realtime": realtime,
@@ -50,9 +59,9 @@ class LoopStats:
             "overruns": self.overruns,
             "late_ticks": self.late,
             "long_ticks": self.long,
-            "jitter_us_p50": float(np.percentile(j, 50)),
-            "jitter_us_p99": float(np.percentile(j, 99)),
+            "jitter_us_p50": float(jp[0]),
+            "jitter_us_p99": float(jp[1]),
             "jitter_us_max": float(j.max()),
-            "tick_us_p50": float(np.percentile(c, 50)),
-            "tick_us_p99": float(np.percentile(c, 99)),
+            "tick_us_p50": float(cp[0]),
+            "tick_us_p99": float(cp[1]),
         }

@@ -21,38 +21,10 @@ import threading
 import time
 
 from app.errors import RiskspaceError
+from app.runtime.rt import demote_current_thread, promote_process
 from app.skeleton.format import RejectCounter, merge_reject_json
 
 _SNAPSHOT_PERIOD_S = 1.0 / 30.0
-
-
-def _realtime_priority() -> str:
-    """Ask the OS to run the loop before the web threads: SCHED_FIFO if allowed (root or
-    CAP_SYS_NICE), else a better nice level, else nothing; and pin it to the last CPU (the web
-    servers and the drives keep the others) where there is more than one and it is allowed.
-    Returns what it got, in words (shown in the state's ``loop.priority``)."""
-    import os
-
-    got = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        got.append("SCHED_FIFO")
-    except (AttributeError, OSError, PermissionError):
-        try:
-            os.nice(-10)
-            got.append("nice -10 (SCHED_FIFO not permitted: run as root or grant CAP_SYS_NICE)")
-        except (AttributeError, OSError, PermissionError):
-            got.append("normal priority (neither SCHED_FIFO nor nice permitted)")
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) > 1:
-            os.sched_setaffinity(0, {cpus[-1]})
-            got.append(f"pinned to CPU {cpus[-1]}")
-        else:
-            got.append("one CPU: not pinned")
-    except (AttributeError, OSError, PermissionError):
-        got.append("CPU affinity not permitted")
-    return ", ".join(got)
 
 
 def _child_main(config, params, cmd, snap_out, frames, state_buf):
@@ -62,10 +34,7 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
     from app.runtime.engine import Engine
     from app.runtime.state_buffer import RobotStateBuffer
 
-    priority = _realtime_priority()
-    import sys
-
-    sys.setswitchinterval(2e-4)  # the helper threads hand the GIL back to the loop within 0.2 ms
+    priority = promote_process()
 
     try:
         eng = Engine(config, params)
@@ -78,6 +47,7 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
     stop = threading.Event()
 
     def pump_frames():
+        demote_current_thread()
         while not stop.is_set():
             try:
                 item = frames.get(timeout=0.2)
@@ -88,6 +58,7 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
             eng.push_frame(*item)
 
     def pump_snapshots():
+        demote_current_thread()
         last = None
         while not stop.is_set():
             s = eng.snapshot()

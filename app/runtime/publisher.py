@@ -16,6 +16,7 @@ import numpy as np
 from app.control.regions import REGION_WORDS
 from app.geometry.capsules import ObstacleCapsules
 from app.runtime.contracts import active_pairs
+from app.runtime.rt import demote_current_thread
 
 SNAPSHOT_HZ = 30.0
 
@@ -40,6 +41,7 @@ class Publisher:
         self._slot = tick_state  # fresh arrays each tick (never mutated): no copy needed
 
     def _run(self):
+        demote_current_thread()  # normal priority, off the loop's CPU (app.runtime.rt)
         while not self._stop.is_set():
             slot, self._slot = self._slot, None
             if slot is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import queue
 import threading
 
+from app.runtime.rt import demote_current_thread
 from app.skeleton.format import FrameError
 
 
@@ -47,6 +48,7 @@ class SkeletonWorker:
             self._rejects.reject(exc)
 
     def _run(self):
+        demote_current_thread()  # normal priority, off the loop's CPU (app.runtime.rt)
         while not self._stop.is_set():
             try:
                 a, b = self._inbox.get(timeout=0.5)  # blocks: no polling, no GIL taken while idle
