@@ -7,7 +7,7 @@ One ``[[drive]]`` table per joint, an optional ``[stream]`` table for the stream
     answer_mode = 2               # 2: every LA/M confirmed "OK"; 1: silent LA + one M per line
     readback_hz = 25.0            # measured-position read-back per drive (round robin per port)
     answer_timeout_ms = 15.0      # a drive that does not answer within this trips the stop
-    loop_watchdog_ms = 20.0       # control loop tick not advancing for longer: stop
+    loop_watchdog_ms = 15.0       # control loop tick not advancing for longer: stop
     stale_grace_s = 0.5           # skeleton stale (engine braking) for longer: stop
     max_line_utilisation = 0.8    # share of the period the RS-232 traffic may take
     xonxoff = true                # manual: XON/XOFF for rapid command sequences
@@ -87,7 +87,7 @@ class StreamConfig:
     # 15 ms: a one-drive 115200-baud exchange is 2.7 ms on the wire (docs/drives.md, "Stopping");
     # with the drive's processing, a 1 ms USB latency timer each way and scheduling it stays < 7 ms
     answer_timeout_s: float = 0.015
-    loop_watchdog_s: float = 0.020  # 20 ticks of the 1 kHz loop; + one period stays inside the 40 ms stop budget
+    loop_watchdog_s: float = 0.015  # 15 ticks of the 1 kHz loop; + one period + host jitter inside the 40 ms stop budget
     stale_grace_s: float = 0.5
     max_line_utilisation: float = 0.8
     xonxoff: bool = True
