@@ -30,17 +30,12 @@ from __future__ import annotations
 import numpy as np
 
 from app.control.impedance import ControlOutput, active_svd
-from app.control.limits import NO_SATURATION, prioritised_saturation
+from app.control.limits import bound_command
 from app.control.regions import classify
-from app.control.safety import bound_acceleration
 
 
 def _bounded(ctrl, qdd_avoid, qdd_task, kin, dt_s):
-    if ctrl.limits is not None:
-        qdd, info = prioritised_saturation(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, ctrl.limits)
-        return qdd, info.cut, info
-    qdd, sat = bound_acceleration(qdd_avoid + qdd_task, ctrl.a_max)
-    return qdd, sat, NO_SATURATION
+    return bound_command(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, ctrl.limits, ctrl.a_max)
 
 
 class TransposeJacobian:

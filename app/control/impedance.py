@@ -36,9 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from app import ranges
-from app.control.limits import BIND_NAMES, NO_SATURATION, Saturation, prioritised_saturation
+from app.control.limits import BIND_NAMES, NO_SATURATION, Saturation, bound_command
 from app.control.regions import REGIONS, classify
-from app.control.safety import bound_acceleration
 from app.errors import ParamError
 from app.risk.shaping import PSI_CODES, PSI_PRESETS, psi
 
@@ -156,11 +155,7 @@ class VirtualImpedance:
         return ControlOutput(qdd, classify(Psi), sigma, Psi, b_f, sat, saturation=info)
 
     def _bound(self, qdd_avoid, qdd_task, kin, dt_s):
-        if self.limits is not None:
-            qdd, info = prioritised_saturation(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, self.limits)
-            return qdd, info.cut, info
-        qdd, sat = bound_acceleration(qdd_avoid + qdd_task, self.a_max)
-        return qdd, sat, NO_SATURATION
+        return bound_command(qdd_avoid, qdd_task, kin.q, kin.qd, dt_s, self.limits, self.a_max)
 
 
 _NO_CODES = np.zeros(0, np.int64)

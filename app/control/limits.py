@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.control.safety import bound_acceleration
 from app.errors import ParamError
 
 #: which limit bound the scaling (index into BIND_NAMES; 0: nothing was cut)
@@ -170,6 +171,17 @@ def prioritised_saturation(qdd_avoid, qdd_task, q, qd, dt_s: float, limits: Join
     qdd = np.clip(c + t * (qdd_avoid - c), lo, hi)
     kind = BIND_NONE if j < 0 else (bind_hi[j] if qdd_avoid[j] > c[j] else bind_lo[j])
     return qdd, Saturation(0.0, float(t), int(j), BIND_NAMES[kind])
+
+
+def bound_command(qdd_avoid, qdd_task, q, qd, dt_s: float, limits: JointLimits | None, a_max):
+    """Every controller's output bound: ``(qdd, saturated, Saturation)``. With ``limits`` the
+    prioritised saturation above; without, the whole command scaled uniformly into ``a_max``
+    (the paper's simulations; ``a_max=None``: unbounded)."""
+    if limits is not None:
+        qdd, info = prioritised_saturation(qdd_avoid, qdd_task, q, qd, dt_s, limits)
+        return qdd, info.cut, info
+    qdd, sat = bound_acceleration(qdd_avoid + qdd_task, a_max)
+    return qdd, sat, NO_SATURATION
 
 
 def brake_command(q, qd, dt_s: float, limits: JointLimits) -> np.ndarray:
