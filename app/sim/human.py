@@ -5,21 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from app.geometry.capsules import ObstacleCapsules
-from app.skeleton.joints import DEFAULT_RADII_M, KINECT_V1_BONES, KINECT_V1_JOINTS
+from app.skeleton.joints import DEFAULT_RADII_M, KINECT_V1_BONES, KINECT_V1_JOINTS, STANDING_ADULT_V1_M
 
 # Standing adult (1.75 m), body frame: x forward, y left, z up, origin between the feet.
-_STANDING = {
-    "HipCenter": (0.0, 0.0, 0.95), "Spine": (0.0, 0.0, 1.15), "ShoulderCenter": (0.0, 0.0, 1.45),
-    "Head": (0.0, 0.0, 1.65),
-    "ShoulderLeft": (0.0, 0.19, 1.42), "ElbowLeft": (0.0, 0.21, 1.14), "WristLeft": (0.02, 0.21, 0.89),
-    "HandLeft": (0.03, 0.21, 0.81),
-    "ShoulderRight": (0.0, -0.19, 1.42), "ElbowRight": (0.0, -0.21, 1.14), "WristRight": (0.02, -0.21, 0.89),
-    "HandRight": (0.03, -0.21, 0.81),
-    "HipLeft": (0.0, 0.09, 0.93), "KneeLeft": (0.01, 0.10, 0.50), "AnkleLeft": (0.0, 0.10, 0.08),
-    "FootLeft": (0.12, 0.10, 0.03),
-    "HipRight": (0.0, -0.09, 0.93), "KneeRight": (0.01, -0.10, 0.50), "AnkleRight": (0.0, -0.10, 0.08),
-    "FootRight": (0.12, -0.10, 0.03),
-}
+_STANDING = STANDING_ADULT_V1_M  # body frame: x forward, y left, z up, origin between the feet
 
 
 def human_joints(position_m, yaw_rad: float = np.pi, reach_right_m=None) -> np.ndarray:

@@ -25,23 +25,12 @@ import numpy as np
 
 from app.skeleton.format import RejectCounter, frame_to_bytes
 from app.skeleton.frame import Body, SkeletonFrame
-from app.skeleton.joints import SENSOR_MAPS
+from app.skeleton.joints import SENSOR_MAPS, STANDING_ADULT_V1_M
 
 # A 1.75 m adult standing upright, facing +x, feet at z = 0 [m] (Kinect v1 joint names); the
 # v2 / Azure joints are placed from these (same landmarks, the extra hand / face / clavicle
 # points interpolated).
-_V1 = {
-    "HipCenter": (0.0, 0.0, 0.95), "Spine": (0.0, 0.0, 1.15), "ShoulderCenter": (0.0, 0.0, 1.45),
-    "Head": (0.0, 0.0, 1.65),
-    "ShoulderLeft": (0.0, 0.19, 1.42), "ElbowLeft": (0.0, 0.21, 1.14), "WristLeft": (0.02, 0.21, 0.89),
-    "HandLeft": (0.03, 0.21, 0.81),
-    "ShoulderRight": (0.0, -0.19, 1.42), "ElbowRight": (0.0, -0.21, 1.14), "WristRight": (0.02, -0.21, 0.89),
-    "HandRight": (0.03, -0.21, 0.81),
-    "HipLeft": (0.0, 0.09, 0.93), "KneeLeft": (0.01, 0.10, 0.50), "AnkleLeft": (0.0, 0.10, 0.08),
-    "FootLeft": (0.12, 0.10, 0.03),
-    "HipRight": (0.0, -0.09, 0.93), "KneeRight": (0.01, -0.10, 0.50), "AnkleRight": (0.0, -0.10, 0.08),
-    "FootRight": (0.12, -0.10, 0.03),
-}
+_V1 = STANDING_ADULT_V1_M
 
 
 def _pose_table() -> dict[str, dict[str, tuple]]:

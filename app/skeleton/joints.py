@@ -217,3 +217,19 @@ SENSOR_MAPS: dict[str, SensorMap] = {
 }
 
 JOINT_COUNTS: dict[str, int] = {s: m.joint_count for s, m in SENSOR_MAPS.items()}
+
+
+#: A 1.75 m adult standing upright, facing +x, feet at z = 0 [m], Kinect v1 joint names: the one
+#: reference body (the simulated people, app.sim.human, and the intake's flood benchmark).
+STANDING_ADULT_V1_M = {
+    "HipCenter": (0.0, 0.0, 0.95), "Spine": (0.0, 0.0, 1.15), "ShoulderCenter": (0.0, 0.0, 1.45),
+    "Head": (0.0, 0.0, 1.65),
+    "ShoulderLeft": (0.0, 0.19, 1.42), "ElbowLeft": (0.0, 0.21, 1.14), "WristLeft": (0.02, 0.21, 0.89),
+    "HandLeft": (0.03, 0.21, 0.81),
+    "ShoulderRight": (0.0, -0.19, 1.42), "ElbowRight": (0.0, -0.21, 1.14), "WristRight": (0.02, -0.21, 0.89),
+    "HandRight": (0.03, -0.21, 0.81),
+    "HipLeft": (0.0, 0.09, 0.93), "KneeLeft": (0.01, 0.10, 0.50), "AnkleLeft": (0.0, 0.10, 0.08),
+    "FootLeft": (0.12, 0.10, 0.03),
+    "HipRight": (0.0, -0.09, 0.93), "KneeRight": (0.01, -0.10, 0.50), "AnkleRight": (0.0, -0.10, 0.08),
+    "FootRight": (0.12, -0.10, 0.03),
+}
