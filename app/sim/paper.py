@@ -32,7 +32,8 @@ from app.geometry.capsules import ObstacleCapsules
 from app.risk.space import RiskParams
 from app.robot.model import RobotModel
 from app.sim.obstacles import Static
-from app.sim.simulation import Simulation, region_stats
+from app.sim.report import region_stats
+from app.sim.simulation import Simulation
 
 DT_S = 5e-5  # 20 kHz (§4.1)
 K_X, B_X = 10.0, 6.3246  # Cartesian impedance gains the paper states for §4.2 (critically damped)

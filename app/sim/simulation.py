@@ -14,7 +14,6 @@ import numpy as np
 from app.control.regions import REGION_INDEX
 from app.control.tick import ControlTick
 from app.sim.closed_loop import ClosedLoop
-from app.sim.report import region_stats  # noqa: F401  (the paper's figures count regions here)
 
 
 @dataclass
