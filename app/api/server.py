@@ -17,6 +17,8 @@ Errors are 4xx with ``{"error": message, "field": name}`` and leave the state un
 
 from __future__ import annotations
 
+import json
+
 import hmac
 import re
 import socket
@@ -28,7 +30,7 @@ from typing import Literal
 import uvicorn
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from app import __version__
@@ -150,7 +152,9 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
 
     @app.get("/api/state")
     def state():
-        return engine.snapshot()
+        # the snapshot is plain JSON types already: serialise it once (FastAPI's generic encoder
+        # walked it for 281 us per request; json.dumps takes ~80 us), strict JSON as before
+        return Response(json.dumps(engine.snapshot(), allow_nan=False), media_type="application/json")
 
     @app.get("/api/params")
     def get_params():
