@@ -220,7 +220,6 @@ def analyse(frames, *, dbar_C_m: float = 0.25, dbar_J_deg: float = 10.0, task: s
     times = np.array([f.t_s for f in frames], dtype=float)
     people = [_people(f, T_robot_camera) for f in frames]
     R = arm.radius
-    shoulder = arm.fixed_a[-1] if len(arm.fixed) else np.zeros(3)
 
     # (a) fixed geometry
     fixed_best, fixed_at, first = math.inf, None, None
