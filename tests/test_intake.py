@@ -22,6 +22,7 @@ from app.skeleton.frame import Body, SkeletonFrame
 from app.skeleton.intake import AllowList, Intake, _Buckets
 from app.skeleton.joints import SENSOR_MAPS
 from app.skeleton.sources import ApiSource, FileSource, OscSource, UdpSource
+from tests.test_sources import _until  # the same wait-for-a-thread helper
 
 WAIT_S = 3.0
 
@@ -54,13 +55,6 @@ class Sink:
         return out
 
 
-def _until(cond, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
 
 
 def _wire(t, **kw) -> bytes:

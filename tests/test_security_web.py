@@ -20,6 +20,7 @@ from viser import _messages as vm
 
 from app.api.server import ApiServer, create_app
 from app.runtime.engine import Engine, EngineConfig
+from tests.test_ui import FakeDrives
 
 pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)
 
@@ -239,30 +240,12 @@ def test_unlocked_browser_changes_apply(ui):
 
 
 # ---------------------------------------------------------------------------- the HTTP API
-class ArmedDrives:
-    """What the API uses of a DriveStreamer: ``armed`` and the four actions."""
+class ArmedDrives(FakeDrives):
+    """What the API uses of a DriveStreamer (the UI tests' fake), armed by default."""
 
     def __init__(self, armed=True):
+        super().__init__(())
         self.armed = armed
-        self.calls: list[str] = []
-
-    def status(self):
-        return {"configured": True, "armed": self.armed, "state": "armed" if self.armed else "disarmed"}
-
-    def arm(self):
-        self.calls.append("arm")
-        self.armed = True
-        return self.status()
-
-    def disarm(self):
-        self.calls.append("disarm")
-        self.armed = False
-        return self.status()
-
-    def estop(self):
-        self.calls.append("estop")
-        self.armed = False
-        return self.status()
 
 
 @pytest.fixture(scope="module")
