@@ -134,6 +134,7 @@ class ControlTick:
         self.risk_params = risk_params or RiskParams()
         self.limits = limits
         self.ssm = ssm if limits is not None else None
+        self._ssm_kernel_args = _ssm_args(self.ssm) if self.ssm is not None else _NO_SSM_ARGS  # once, not per tick
         if limits is not None:
             a_max = limits.a_max_rad_s2
         self.a_max = robot.a_max_rad_s2 if isinstance(a_max, str) else a_max
@@ -213,7 +214,7 @@ class ControlTick:
             self.a_max if use else _NO_LIMIT, use,
             lim.q_min_rad if box else _NO_LIMIT, lim.q_max_rad if box else _NO_LIMIT,
             lim.v_max_rad_s if box else _NO_LIMIT, lim.a_max_rad_s2 if box else _NO_LIMIT, box,
-            ssm is not None, *(_ssm_args(ssm) if ssm is not None else _NO_SSM_ARGS),
+            ssm is not None, *self._ssm_kernel_args,
         ))
         qdd = f.qdd
         if not np.isfinite(qdd @ qdd):
