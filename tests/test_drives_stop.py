@@ -77,7 +77,9 @@ def test_a_silent_drive_is_detected_at_the_answer_timeout(rig):
     """Detection runs on the streamer's clock: frozen, a mute drive is waited for; moved on by
     the answer timeout, it stops - at exactly that clock time."""
     clock = TestClock()
-    emu, eng, s = rig(joints=THREE, stream={"answer_timeout_ms": None}, clock=clock)  # the default timeout
+    # the default answer timeout; the loop watchdog out of the way (this test is about the answers,
+    # and a loaded VM stalls the fake engine's thread for longer than 15 ms now and then)
+    emu, eng, s = rig(joints=THREE, stream={"answer_timeout_ms": None, "loop_watchdog_ms": 1000.0}, clock=clock)
     timeout = s.config.stream.answer_timeout_s
     assert timeout == StreamConfig().answer_timeout_s
     s.arm()
