@@ -280,7 +280,7 @@ class Engine:
             if self._recorder is not None and self._recorder.active:
                 raise RiskspaceError(f"already recording to {self._recorder.path}")
             try:
-                rec = Recorder(path)
+                rec = Recorder(path, robot=self.robot)  # robot: the Foxglove channels' arm
             except OSError as exc:
                 raise RiskspaceError(f"cannot record to {path}: {exc}") from exc
             self._recorder = rec
@@ -588,6 +588,9 @@ class Engine:
         }
         snap.update(tick_fields(self.robot, self._tick.risk_space, res, obstacles, stale_braking))
         self._snapshot = snap
+        rec = self._recorder  # the Foxglove channels are drawn from it on the recorder's thread
+        if rec is not None:
+            rec.put_snapshot(snap)
 
 
 __all__ = ["Engine", "EngineConfig", "ACTIONS", "REGIONS"]

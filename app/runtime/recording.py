@@ -10,6 +10,13 @@ Why MCAP: the robotics norm for logs (self-describing, streamable, opens in Foxg
 * ``/state``     the robot's trajectory at ``state_every`` ticks (q, qd, region, risk, distance);
 * ``/report``    the report, once at the end.
 
+Beside them, Foxglove's own channels (app.runtime.foxglove_scene: ``/tf``, ``/scene``,
+``/joint_states`` in protobuf with the ``foxglove.*`` schemas, ``/risk`` in JSON with a real JSON
+schema), so a recording opens in Foxglove's 3D panel as the arm, the person and the risk lines.
+They are drawn from the ~30 Hz snapshots (:meth:`Recorder.put_snapshot`, at most ``SCENE_HZ``),
+converted on this writer thread; replay reads only the channels above, so they change nothing
+of it. A conversion error stops the Foxglove channels only (``status()["foxglove_error"]``).
+
 The control loop never waits on the disk: it puts messages on a queue; this writer thread
 encodes and writes them unchunked (each record lands in the file as it comes) and flushes at
 least every ``FLUSH_S`` = 0.2 s, so a crash or ``kill -9`` loses at most the last 0.2 s and the
@@ -32,6 +39,8 @@ from mcap.reader import StreamReader
 from mcap.records import Channel, Message
 from mcap.writer import Writer
 
+from app.runtime.foxglove_scene import PROTOBUF_TYPES, RISK_SCHEMA_BYTES, SCENE_HZ, FoxgloveScene
+
 FLUSH_S = 0.2
 FORMAT = "riskspace-run/1"
 CHANNELS = ("/meta", "/skeleton", "/params", "/commands", "/state", "/report")
@@ -43,10 +52,16 @@ class RecordingError(Exception):
 
 
 class Recorder:
-    """``put(channel, tick, t_s, payload)`` from the loop; everything else on its own thread."""
+    """``put(channel, tick, t_s, payload)`` from the loop, ``put_snapshot(snap)`` from the snapshot
+    publisher; everything else on its own thread. ``robot`` (the engine's RobotModel): the
+    Foxglove channels' arm (None: no Foxglove channels)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, robot=None):
         self.path = Path(path)
+        self.robot = robot
+        self.foxglove_error: str | None = None
+        self._scene = None
+        self._last_scene_t: float | None = None
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.error: str | None = None
         self.messages = 0
@@ -58,6 +73,8 @@ class Recorder:
             self._writer.start(profile="", library=FORMAT)
             sid = self._writer.register_schema(name="json", encoding="jsonschema", data=_SCHEMA)
             self._chan = {c: self._writer.register_channel(topic=c, message_encoding="json", schema_id=sid) for c in CHANNELS}
+            if robot is not None:
+                self._register_foxglove()
             self._file.flush()
         except OSError:
             self._file.close()
@@ -74,13 +91,55 @@ class Recorder:
         if self.error is None and not self._closed.is_set():
             self._q.put((channel, tick, t_s, payload))
 
+    def put_snapshot(self, snap: dict) -> None:
+        """A published snapshot (never mutated afterwards) for the Foxglove channels; never blocks."""
+        if self.robot is not None and self.foxglove_error is None:
+            self.put("/snapshot", snap.get("tick", 0), snap.get("t_s", 0.0), snap)
+
     def close(self, timeout_s: float = 5.0) -> None:
+        """Finish the file; waits while the writer makes progress, gives up after ``timeout_s``
+        without any (a hung disk): a long headless run's backlog of scenes is written whole."""
         if not self._closed.is_set():
             self._q.put(None)
-            self._thread.join(timeout_s)
+            seen, idle_since = -1, time.monotonic()
+            while self._thread.is_alive() and time.monotonic() - idle_since < timeout_s:
+                self._thread.join(min(0.2, timeout_s))
+                if self.messages != seen:
+                    seen, idle_since = self.messages, time.monotonic()
 
     def status(self) -> dict:
-        return {"active": self.active, "path": str(self.path), "messages": self.messages, "error": self.error}
+        out = {"active": self.active, "path": str(self.path), "messages": self.messages, "error": self.error}
+        if self.foxglove_error:
+            out["foxglove_error"] = self.foxglove_error
+        return out
+
+    def _register_foxglove(self):
+        self._fox_chan = {}
+        for topic, cls in PROTOBUF_TYPES.items():
+            schema = cls.get_schema()
+            sid = self._writer.register_schema(name=schema.name, encoding=schema.encoding, data=schema.data)
+            self._fox_chan[topic] = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid)
+        sid = self._writer.register_schema(name="riskspace.Risk", encoding="jsonschema", data=RISK_SCHEMA_BYTES)
+        self._fox_chan["/risk"] = self._writer.register_channel(topic="/risk", message_encoding="json", schema_id=sid)
+
+    def _write_scene(self, snap: dict, stamp: int):
+        """The Foxglove messages of one snapshot, at most ``SCENE_HZ`` (half a period apart at least)."""
+        t_s = float(snap.get("t_s", 0.0))
+        last = self._last_scene_t
+        if self.foxglove_error is not None or (last is not None and 0.0 <= t_s - last < 0.5 / SCENE_HZ):
+            return
+        self._last_scene_t = t_s
+        try:
+            if self._scene is None:
+                self._scene = FoxgloveScene(self.robot)
+            encoded = [(topic, json.dumps(msg, allow_nan=False).encode() if topic == "/risk" else msg.encode())
+                       for topic, msg in self._scene.messages(snap, stamp)]
+        except Exception as exc:  # noqa: BLE001 - a drawing glitch must not stop the replay channels
+            self.foxglove_error = f"Foxglove channels stopped: {type(exc).__name__}: {exc}"
+            return
+        for topic, data in encoded:
+            self._writer.add_message(channel_id=self._fox_chan[topic], log_time=stamp, publish_time=stamp, data=data)
+            self.messages += 1
 
     def _run(self):
         last_flush = time.monotonic()
@@ -95,9 +154,12 @@ class Recorder:
                 if item is not ...:
                     channel, tick, t_s, payload = item
                     stamp = int(round(t_s * 1e9))
-                    data = json.dumps({"tick": tick, "t_s": t_s, **payload}, allow_nan=False, default=_plain).encode()
-                    self._writer.add_message(channel_id=self._chan[channel], log_time=stamp, publish_time=stamp, data=data)
-                    self.messages += 1
+                    if channel == "/snapshot":
+                        self._write_scene(payload, stamp)
+                    else:
+                        data = json.dumps({"tick": tick, "t_s": t_s, **payload}, allow_nan=False, default=_plain).encode()
+                        self._writer.add_message(channel_id=self._chan[channel], log_time=stamp, publish_time=stamp, data=data)
+                        self.messages += 1
                 now = time.monotonic()
                 if now - last_flush >= FLUSH_S:
                     self._file.flush()
@@ -154,6 +216,8 @@ def read_recording(path: Path) -> RecordingData:
                     topics[rec.id] = rec.topic
                 elif isinstance(rec, Message):
                     topic = topics.get(rec.channel_id)
+                    if topic not in CHANNELS:
+                        continue  # the Foxglove channels (protobuf among them): not replay's inputs
                     msg = json.loads(rec.data)
                     if topic == "/meta":
                         meta = meta or msg
