@@ -275,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="riskspace",
         description="Risk-space virtual impedance control for safe human-robot interaction (Lo, Cheng, Huang).",
     )
-    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{serve,record,replay,calibrate,drives-emulator,reproduce,bench,evaluate}")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="{serve,record,replay,calibrate,drives-emulator,reproduce,bench,evaluate,sweep}")
     sp = sub.add_parser("serve", help="run the engine with the web UI (:8080) and the HTTP API (:8000)")
     _add_engine_args(sp)
     sp.add_argument("--drives", help="drives TOML: stream to FAULHABER MCDC drives once armed (UI toggle or POST /api/drives)")
@@ -342,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--camera", help="TOML with the camera->robot 4x4, for motions recorded in the camera frame")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(fn=_cmd_evaluate)
+    from app.sweep.cli import add_sweep_parser  # riskspace sweep (app.sweep)
+
+    add_sweep_parser(sub)
     return ap
 
 
