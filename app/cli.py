@@ -138,6 +138,12 @@ def _cmd_serve(args) -> int:
         ui = UiServer(engine, host=args.host, port=args.ui_port, token=token, drives=drives, api_url=api.url,
                       lock_changes=beyond, **allow)
         print(f"UI http://{args.host}:{ui.port}")
+    fox = None
+    if args.foxglove_port is not None:  # app.foxglove.live: read-only, same Origin/Host rules
+        from app.foxglove.live import FoxgloveLive
+
+        fox = FoxgloveLive(engine, args.foxglove_port, host=args.host, **allow).start()
+        print(f"Foxglove {fox.url} (Open connection > Foxglove WebSocket)")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -149,6 +155,8 @@ def _cmd_serve(args) -> int:
             drives.shutdown("process exiting")
         if ui is not None:
             ui.stop()
+        if fox is not None:
+            fox.stop()
         api.stop()
         if src is not None:
             src.stop()
@@ -288,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a browser Origin allowed besides the server's own (e.g. https://ops.example behind a proxy); repeatable")
     sp.add_argument("--allow-host", action="append", metavar="NAME[:PORT]",
                     help="a Host header allowed besides localhost, 127.0.0.1, [::1] and the bound address; repeatable")
+    sp.add_argument("--foxglove-port", type=int, metavar="P",
+                    help="also serve /tf, /scene, /joint_states, /risk live over the Foxglove WebSocket protocol on P (read-only)")
     sp.set_defaults(fn=_cmd_serve)
 
     rc = sub.add_parser("record", help="run headless and record everything needed to re-run the session (MCAP)")
