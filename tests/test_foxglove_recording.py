@@ -200,3 +200,32 @@ def _rot_xyzw(q):
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def test_shipped_layout_names_real_channels_and_fields():
+    """docs/foxglove-layout.json: every panel of the tree is configured, the 3D panel shows /scene
+    in the frame the scene is drawn in, and every plotted path is a field of the /risk schema."""
+    from pathlib import Path
+
+    from app.runtime.foxglove_scene import WORLD
+
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    ids = []
+
+    def walk(node):
+        if isinstance(node, str):
+            ids.append(node)
+        else:
+            walk(node["first"])
+            walk(node["second"])
+
+    walk(layout["layout"])
+    assert sorted(ids) == sorted(layout["configById"])
+    three_d = layout["configById"]["3D!riskspace"]
+    assert three_d["followTf"] == WORLD and three_d["topics"]["/scene"]["visible"]
+    paths = [p["value"] for k, c in layout["configById"].items() if k.startswith("Plot!") for p in c["paths"]]
+    assert paths
+    for path in paths:
+        topic, fld = path.split(".", 1)
+        assert topic in TOPICS and topic == "/risk" and fld in RISK_SCHEMA["properties"], path
+        assert RISK_SCHEMA["properties"][fld]["type"] in ("number", "integer", ["number", "null"])
