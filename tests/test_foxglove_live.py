@@ -123,3 +123,14 @@ def test_a_client_without_the_subprotocol_is_turned_away(live):
     with pytest.raises(InvalidStatus) as e:
         connect(f"ws://127.0.0.1:{fox.port}", open_timeout=10)
     assert e.value.response.status_code == 400
+
+
+def test_a_taken_port_is_a_clear_error_and_serve_takes_the_option(live):
+    from app.cli import build_parser
+    from app.errors import RiskspaceError
+
+    fox, eng = live
+    with pytest.raises(RiskspaceError, match=f"cannot serve Foxglove on 127.0.0.1:{fox.port}"):
+        FoxgloveLive(eng, port=fox.port).start()
+    assert build_parser().parse_args(["serve", "--foxglove-port", "8765"]).foxglove_port == 8765
+    assert build_parser().parse_args(["serve"]).foxglove_port is None  # off unless asked for

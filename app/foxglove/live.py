@@ -35,6 +35,7 @@ from websockets.sync.client import connect
 from websockets.sync.server import serve
 
 from app.api.security import OriginPolicy
+from app.errors import RiskspaceError
 from app.runtime.foxglove_scene import RISK_SCHEMA_BYTES, SCENE_HZ, FoxgloveScene
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -112,9 +113,9 @@ class FoxgloveLive:
         try:
             self._relay = serve(self._relay_one, self.host, self._want_port, process_request=self._guard,
                                 subprotocols=[SUBPROTOCOL], max_size=MAX_CLIENT_MESSAGE_BYTES)
-        except OSError:
+        except OSError as exc:
             self._sdk.stop()
-            raise
+            raise RiskspaceError(f"cannot serve Foxglove on {self.host}:{self._want_port}: {exc.strerror or exc}") from exc
         self.port = self._relay.socket.getsockname()[1]
         self._threads = [threading.Thread(target=self._relay.serve_forever, name="foxglove-relay", daemon=True),
                          threading.Thread(target=self._publish_loop, name="foxglove-publish", daemon=True)]
@@ -149,7 +150,7 @@ class FoxgloveLive:
             client.close(1002, f"this server speaks {SUBPROTOCOL}")
             return
         try:
-            upstream = connect(self._upstream, subprotocols=[SUBPROTOCOL], ssl=self._ssl, max_size=None, open_timeout=5)
+            upstream = connect(self._upstream, subprotocols=[SUBPROTOCOL], ssl=self._ssl, max_size=None, open_timeout=15)
         except (OSError, TimeoutError) as exc:
             client.close(1011, f"Foxglove server unavailable: {exc}"[:120])
             return
@@ -162,7 +163,9 @@ class FoxgloveLive:
     # ------------------------------------------------------------------ publishing
     def _publish_loop(self):
         period = 1.0 / SCENE_HZ
-        while not self._stop.wait(period):
+        next_t = time.monotonic()
+        while not self._stop.wait(max(0.0, next_t - time.monotonic())):
+            next_t = max(next_t + period, time.monotonic() - period)  # SCENE_HZ on average, no burst after a stall
             if self._subs.count == 0:
                 continue
             try:
