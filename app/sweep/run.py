@@ -66,6 +66,15 @@ def replay_bytes(name: str, data: bytes, point: dict) -> dict:
         return replay_path(str(path), point)
 
 
+def warm_up() -> float:
+    """Load riskspace and its compiled kernels on a worker (numba's cache) before the timed replays."""
+    t0 = time.perf_counter()
+    from app.runtime.engine import Engine, EngineConfig
+
+    Engine(EngineConfig(realtime=False, scenario=None, autostart=False)).warmup()
+    return time.perf_counter() - t0
+
+
 def fingerprint(path: str) -> tuple[int, str] | None:
     """(size, SHA-256) of the file at ``path`` on this machine, None if it cannot be read."""
     try:
@@ -101,6 +110,7 @@ def run_sweep(recordings: list, points: list[dict], *, scheduler: str | None = N
     jobs = [(i, j) for i in range(len(paths)) for j in range(len(points))]
     t0 = time.perf_counter()
     if workers == 0 and scheduler is None:
+        warm_up()
         outcomes, shipped = _run_serial(paths, points, jobs, progress), {str(p): "local" for p in paths}
     else:
         outcomes, shipped = _run_dask(paths, points, jobs, scheduler, workers, ship, processes, progress)
@@ -142,6 +152,7 @@ def _run_dask(paths, points, jobs, scheduler, workers, ship, processes, progress
                                silence_logs=logging.ERROR, **where)
         client = Client(cluster)
     try:
+        client.run(warm_up)  # every worker, once: the replays' times are then the replays'
         shipped = _shipping(client, paths, ship, local_cluster=cluster is not None)
         refs = {}
         for i, p in enumerate(paths):
