@@ -100,6 +100,7 @@ def plot_heatmaps(rows: list[dict], axes: list[str], out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib import patheffects
 
     paths = []
     for a, b in itertools.combinations(axes, 2):
@@ -123,7 +124,8 @@ def plot_heatmaps(rows: list[dict], axes: list[str], out: Path) -> list[Path]:
             axp.set_title(title)
             for x, y in itertools.product(range(len(va)), range(len(vb))):
                 if np.isfinite(data[y, x]):
-                    axp.text(x, y, f"{data[y, x]:.3g}", ha="center", va="center", fontsize=8, color="w")
+                    axp.text(x, y, f"{data[y, x]:.3g}", ha="center", va="center", fontsize=8, color="k",
+                             path_effects=[patheffects.withStroke(linewidth=2.5, foreground="w")])
             fig.colorbar(im, ax=axp)
         fig.tight_layout()
         p = out / f"heatmap_{a}_{b}.png"
