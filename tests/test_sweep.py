@@ -154,3 +154,17 @@ def test_outputs_survive_failed_rows(tmp_path):
     text = (tmp_path / "sweep.csv").read_text().splitlines()
     assert text[0] == "recording,k_r,min_distance_m,tracking_error_rms_m,error" and text[2].endswith("RecordingError: bad")
     assert paths["heatmaps"] == []  # one axis: no pair
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(recording, monkeypatch):
+    import socket
+
+    from app.errors import RiskspaceError
+    from app.sweep import run as sweep_run
+
+    monkeypatch.setattr(sweep_run, "CONNECT_TIMEOUT_S", 1.0)
+    with socket.socket() as s:  # a port nobody listens on: bound, never listening
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        with pytest.raises(RiskspaceError, match=f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}"):
+            run_sweep([recording], [{}], scheduler=f"tcp://127.0.0.1:{port}")

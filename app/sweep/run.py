@@ -33,6 +33,7 @@ from app.errors import RiskspaceError
 from app.sweep.grid import point_label
 
 SHIP_MODES = ("auto", "path", "bytes")
+CONNECT_TIMEOUT_S = 10.0  # to reach an address-given scheduler
 
 
 @dataclass
@@ -142,7 +143,7 @@ def _run_dask(paths, points, jobs, scheduler, workers, ship, processes, progress
     cluster = None
     if scheduler:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise RiskspaceError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
     else:
