@@ -229,3 +229,45 @@ def test_shipped_layout_names_real_channels_and_fields():
         topic, fld = path.split(".", 1)
         assert topic in TOPICS and topic == "/risk" and fld in RISK_SCHEMA["properties"], path
         assert RISK_SCHEMA["properties"][fld]["type"] in ("number", "integer", ["number", "null"])
+
+
+def test_scenes_are_drawn_on_the_recorders_thread_not_the_loops(tmp_path, monkeypatch):
+    """The loop only queues the snapshot it already built; pinocchio and protobuf run on the writer."""
+    import threading
+
+    from app.runtime import foxglove_scene
+
+    threads = set()
+    real = foxglove_scene.FoxgloveScene.messages
+
+    def spy(self, snap, stamp_ns):
+        threads.add(threading.current_thread().name)
+        return real(self, snap, stamp_ns)
+
+    monkeypatch.setattr(foxglove_scene.FoxgloveScene, "messages", spy)
+    eng = Engine(EngineConfig(realtime=False, scenario="exp2", source="sim:exp2"))
+    eng.start_recording(tmp_path / "t.mcap")
+    eng.run_ticks(200)
+    eng.stop_recording()
+    assert threads == {"recorder"}
+
+
+def test_close_waits_for_a_backlog_of_scenes_while_the_writer_progresses(tmp_path):
+    """A fast headless run leaves many snapshots queued: close() keeps waiting while the writer
+    makes progress (its timeout is for a writer that makes none), so the file ends complete."""
+    from app.runtime.recording import Recorder
+
+    eng = Engine(EngineConfig(realtime=False, scenario="exp2", source="sim:exp2"))
+    eng.run_ticks(1200)
+    snap = eng.snapshot()
+    rec = Recorder(tmp_path / "b.mcap", robot=eng.robot)
+    rec.put("/meta", 0, 0.0, eng._meta())
+    n = 400
+    for k in range(n):
+        rec.put_snapshot({**snap, "tick": k * 40, "t_s": k * 0.04})
+    rec.put("/report", n * 40, n * 0.04, {"report": eng.report()})
+    rec.close(timeout_s=0.05)  # far less than 400 scenes take
+    assert rec.status()["active"] is False and rec.error is None
+    data = read_recording(tmp_path / "b.mcap")
+    assert not data.truncated and data.report is not None
+    assert sum(1 for t, *_ in decoded(tmp_path / "b.mcap") if t == "/scene") == n
