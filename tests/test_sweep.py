@@ -168,3 +168,13 @@ def test_an_unreachable_scheduler_is_a_clear_error(recording, monkeypatch):
         port = s.getsockname()[1]
         with pytest.raises(RiskspaceError, match=f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}"):
             run_sweep([recording], [{}], scheduler=f"tcp://127.0.0.1:{port}")
+
+
+def test_parquet_reads_back_the_rows(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from app.sweep.outputs import write_parquet
+
+    rows = [{"recording": "a", "k_r": 100.0, "min_distance_m": 0.1 + 0.2, "error": ""},
+            {"recording": "b", "k_r": 400.0, "min_distance_m": None, "error": "b at k_r=400.0: boom"}]
+    table = pq.read_table(write_parquet(rows, tmp_path / "s.parquet"))
+    assert table.to_pylist() == rows
