@@ -19,8 +19,8 @@ from app.foxglove.live import SUBPROTOCOL, FoxgloveLive
 from app.runtime.engine import Engine, EngineConfig
 
 pytest.importorskip("mcap_protobuf")
-from mcap.records import Schema  # noqa: E402
-from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
+from mcap.records import Schema
+from mcap_protobuf.decoder import DecoderFactory
 
 pytestmark = pytest.mark.realtime
 

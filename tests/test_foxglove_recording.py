@@ -12,16 +12,24 @@ import numpy as np
 import pytest
 
 from app.runtime.engine import Engine, EngineConfig
-from app.runtime.foxglove_scene import CLEAR_RGBA, FoxgloveScene, RISK_SCHEMA, SCENE_HZ, TOPICS, risk_rgba, z_to
+from app.runtime.foxglove_scene import (
+    CLEAR_RGBA,
+    RISK_SCHEMA,
+    SCENE_HZ,
+    TOPICS,
+    FoxgloveScene,
+    risk_rgba,
+    z_to,
+)
 from app.runtime.recording import CHANNELS, read_recording
 from app.runtime.replay import replay
 
 jsonschema = pytest.importorskip("jsonschema")
 pytest.importorskip("mcap_protobuf")
-from mcap.decoder import DecoderFactory as McapDecoderFactory  # noqa: E402
-from mcap.reader import make_reader  # noqa: E402
-from mcap.records import Schema  # noqa: E402
-from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.reader import make_reader
+from mcap.records import Schema
+from mcap_protobuf.decoder import DecoderFactory
 
 TICKS = 1500  # 1.5 s at 1 kHz: exp2's person reaches into the buffer (active pairs) well before
 

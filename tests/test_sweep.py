@@ -128,7 +128,7 @@ def test_pareto_front_oracle():
 
 
 def test_cli_serial_writes_csv_that_reads_back_exactly_and_figures(recording, serial, tmp_path, capsys):
-    points, reports = serial
+    _, reports = serial
     out = tmp_path / "out"
     assert main(["sweep", str(recording), "--grid", GRID[0], "--grid", GRID[1], "--workers", "0", "--quiet",
                  "--out", str(out)]) == 0

@@ -29,7 +29,11 @@ import threading
 import time
 
 import foxglove
-from foxglove.channels import FrameTransformsChannel, JointStatesChannel, SceneUpdateChannel
+from foxglove.channels import (
+    FrameTransformsChannel,
+    JointStatesChannel,
+    SceneUpdateChannel,
+)
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 from websockets.sync.server import serve
@@ -95,7 +99,7 @@ class FoxgloveLive:
         self.port: int | None = None
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "FoxgloveLive":
+    def start(self) -> FoxgloveLive:
         cert, key = self_signed_pair()
         self._ssl = ssl.create_default_context(cadata=cert.decode())  # trusts that certificate only
         self.ctx = foxglove.Context()

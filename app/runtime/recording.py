@@ -39,7 +39,12 @@ from mcap.reader import StreamReader
 from mcap.records import Channel, Message
 from mcap.writer import Writer
 
-from app.runtime.foxglove_scene import PROTOBUF_TYPES, RISK_SCHEMA_BYTES, SCENE_HZ, FoxgloveScene
+from app.runtime.foxglove_scene import (
+    PROTOBUF_TYPES,
+    RISK_SCHEMA_BYTES,
+    SCENE_HZ,
+    FoxgloveScene,
+)
 
 FLUSH_S = 0.2
 FORMAT = "riskspace-run/1"
