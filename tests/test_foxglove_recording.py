@@ -279,3 +279,33 @@ def test_close_waits_for_a_backlog_of_scenes_while_the_writer_progresses(tmp_pat
     data = read_recording(tmp_path / "b.mcap")
     assert not data.truncated and data.report is not None
     assert sum(1 for t, *_ in decoded(tmp_path / "b.mcap") if t == "/scene") == n
+
+
+def test_the_recorders_thread_gives_the_loops_real_time_priority_back(tmp_path):
+    """The recorder is started from the loop's thread, whose SCHED_FIFO its thread inherits; it
+    must drop it (it now draws scenes) so that the loop preempts it whenever a tick is due."""
+    import os
+    import threading
+    import time
+
+    from app.runtime.recording import Recorder
+
+    out = {}
+
+    def as_the_loop():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (AttributeError, OSError, PermissionError):
+            out["skip"] = True
+            return
+        rec = Recorder(tmp_path / "rt.mcap")
+        time.sleep(0.2)
+        out["policy"] = os.sched_getscheduler(rec._thread.native_id)
+        rec.close()
+
+    t = threading.Thread(target=as_the_loop)
+    t.start()
+    t.join(10)
+    if out.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert out["policy"] == os.SCHED_OTHER

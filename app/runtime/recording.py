@@ -45,6 +45,7 @@ from app.runtime.foxglove_scene import (
     SCENE_HZ,
     FoxgloveScene,
 )
+from app.runtime.rt import demote_current_thread
 
 FLUSH_S = 0.2
 FORMAT = "riskspace-run/1"
@@ -147,6 +148,9 @@ class Recorder:
             self.messages += 1
 
     def _run(self):
+        # started from the loop's thread (start_recording runs between ticks): give SCHED_FIFO back,
+        # the scenes drawn here take ~1.4 ms and the loop must preempt them (app.runtime.rt)
+        demote_current_thread()
         last_flush = time.monotonic()
         try:
             while True:
