@@ -31,6 +31,8 @@ from app.control.trajectory import FixedPoint, Polygon
 from app.geometry.capsules import ObstacleCapsules
 from app.risk.space import RiskParams
 from app.robot.model import RobotModel
+from app.sim import figures
+from app.sim.figure_style import save
 from app.sim.obstacles import Static
 from app.sim.report import region_stats
 from app.sim.simulation import Simulation
@@ -133,16 +135,20 @@ def sim1(robot: RobotModel | None = None, duration_s: float = 0.2) -> tuple[dict
         "per_sigma_thre": per_sigma,
         "claims": {
             "risk dynamics identical across poses in S_p (paper settings, b_f of (33) active)": {
-                "holds": bool(max(diffs) < 1e-3 * r0n), "value": float(max(diffs)),
+                "holds": bool(max(diffs) < 1e-3 * r0n), "value": {"max difference of ||r+|| in S_p": float(max(diffs))},
             },
             "identical across poses in S_p with constant damping, up to O(dt) sampling error": {
-                "holds": bool(const[0] < 1e-2 * r0n and const[1] < 0.3 * const[0]), "value": const,
+                "holds": bool(const[0] < 1e-2 * r0n and const[1] < 0.3 * const[0]), "value": {"max difference of ||r+|| in S_p at dt, dt/5": const},
             },
-            "larger sigma_thre converges to a larger risk": {"holds": bool(finals[0] > finals[1] > finals[2]), "value": finals},
-            "sigma_thre = 1e-1 never re-enters S_p": {"holds": bool(max(reent[1e-1]) == 0), "value": reent[1e-1]},
+            "larger sigma_thre converges to a larger risk": {
+                "holds": bool(finals[0] > finals[1] > finals[2]), "value": {"final ||r+|| at sigma_thre = 1e-1, 1e-3, 1e-5": finals},
+            },
+            "sigma_thre = 1e-1 never re-enters S_p": {
+                "holds": bool(max(reent[1e-1]) == 0), "value": {"S_p re-entries of pose 1, 2": reent[1e-1]},
+            },
             "smaller sigma_thre re-enter S_p": {
                 "holds": bool(min(reent[1e-3]) > 0 and min(reent[1e-5]) > 0),
-                "value": {"1e-3": reent[1e-3], "1e-5": reent[1e-5]},
+                "value": {"S_p re-entries of pose 1, 2 at 1e-3": reent[1e-3], "at 1e-5": reent[1e-5]},
             },
         },
     }
@@ -154,42 +160,6 @@ def _sp_diff(a: Run, b: Run) -> float:
     first = np.flatnonzero(~both)
     upto = first[0] if first.size else both.size
     return float(np.max(np.abs(a.trace["r_plus_norm"][:upto] - b.trace["r_plus_norm"][:upto]))) if upto else 0.0
-
-
-def _plot_sim1(extra, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(SIM1_SIGMAS), 1, figsize=(7, 7), sharex=True)
-    for ax, (sigma_thre, rr) in zip(axes, extra["runs"].items()):
-        for k, r in enumerate(rr):
-            t = r.trace["t_s"] * 1e3
-            ax.semilogy(t, np.maximum(r.trace["r_plus_norm"], 1e-14), label=f"pose {k + 1}")
-            _shade_boundary(ax, t, r.trace["region"])
-        ax.set_ylabel("||r+||")
-        ax.set_title(f"sigma_thre = {sigma_thre:g}", fontsize=9)
-        ax.legend(fontsize=8)
-    axes[-1].set_xlabel("t [ms]")
-    fig.suptitle("Simulation 1 (Fig. 5): consistent risk dynamics; grey = boundary layer")
-    return [_save(fig, out / "sim1.png")]
-
-
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _shade_boundary(ax, t, region):
-    inb = np.isin(region, [REGION_INDEX["S_Bo"], REGION_INDEX["S_Bp"]])
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], inb.astype(int), [0]])))
-    for s, e in zip(edges[::2], edges[1::2]):
-        ax.axvspan(t[s], t[min(e, len(t) - 1)], color="0.85", lw=0)
 
 
 # ----------------------------------------------------------------------------------- sim 2
@@ -246,40 +216,23 @@ def sim2(robot: RobotModel | None = None, duration_s: float = 2.0, a_max="robot"
         }
         extra[key] = run
     out["claims"] = {
-        "(a) starts in the boundary layer near the J_r singularity": {"holds": bool(extra["a"].trace["region"][0] == S_BO)},
-        "(a) converges to S_Bo (or S_o) in finite time, bounded": {
-            "holds": out["a"]["settles_in_S_Bo_or_S_o"] and out["a"]["bounded"]
+        "(a) starts in the boundary layer near the J_r singularity": {
+            "holds": bool(extra["a"].trace["region"][0] == S_BO),
+            "value": {"initial region": REGIONS[int(extra["a"].trace["region"][0])], "initial sigma_min(J_r)": out["a"]["sigma_r_min_initial"]},
         },
-        "(b) converges to S_Bo (or S_o) in finite time, bounded": {
-            "holds": out["b"]["settles_in_S_Bo_or_S_o"] and out["b"]["bounded"]
-        },
+        **{f"({k}) converges to S_Bo (or S_o) in finite time, bounded": {
+            "holds": out[k]["settles_in_S_Bo_or_S_o"] and out[k]["bounded"],
+            "value": {"settles after [s]": out[k]["time_to_settle_s"], "final region": out[k]["final_region"],
+                      "max ||r+||": out[k]["max_risk_norm"]},
+        } for k in "ab"},
         "never collides (obstacle or self)": {
-            "holds": bool(min(out[k][f] for k in "ab" for f in ("min_distance_m", "min_self_distance_m")) > 0)
+            "holds": bool(min(out[k][f] for k in "ab" for f in ("min_distance_m", "min_self_distance_m")) > 0),
+            "value": {"min obstacle distance [cm]": 100 * min(out[k]["min_distance_m"] for k in "ab"),
+                      "min self distance [cm]": 100 * min(out[k]["min_self_distance_m"] for k in "ab")},
         },
     }
+    out["setup"] = {"sigma_thre": vic.sigma_thre, "dbar_C_m": rp.dbar_C_m}
     return out, extra
-
-
-def _plot_sim2(extra, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    for ax, key, sv, lab in ((axes[0], "a", "sigma_r_min", "sigma_min(J_r)"), (axes[1], "b", "dphi_max", "phi'(r) (J_phi)")):
-        tr = extra[key].trace
-        t = tr["t_s"] * 1e3
-        _shade_boundary(ax, t, tr["region"])
-        ax.plot(t, tr[sv], "b", label=lab)
-        ax2 = ax.twinx()
-        ax2.plot(t, tr["r_plus_norm"], "r", label="||r+||")
-        ax.set_ylabel(lab, color="b")
-        ax2.set_ylabel("||r+||", color="r")
-        ax.set_title(f"({key})", fontsize=9)
-    axes[-1].set_xlabel("t [ms]")
-    fig.suptitle("Simulation 2 (Fig. 6): near singularity of J_r (a) and J_phi (b)")
-    return [_save(fig, out / "sim2.png")]
 
 
 # ----------------------------------------------------------------------------------- sim 3
@@ -326,39 +279,26 @@ def sim3(robot: RobotModel | None = None, duration_s: float = 3.0, k_r: float | 
         f"paper states; lambda = 0.15 is reached at {0.15 / 0.15 ** (1 / 7) * 100:.2f} cm. The paper's values are kept."
     )
     v, t, l = out["VIC"], out["TJ"], out["VL"]
+    paper3 = (v, t, l)
     out["claims"] = {
-        "VIC has the lowest risk": {"holds": bool(v["max_risk_norm"] < min(t["max_risk_norm"], l["max_risk_norm"]))},
+        "VIC has the lowest risk": {
+            "holds": bool(v["max_risk_norm"] < min(t["max_risk_norm"], l["max_risk_norm"])),
+            "value": {"max ||r+|| of VIC, TJ, VL": [m["max_risk_norm"] for m in paper3]},
+        },
         "VIC keeps a larger closest distance than TJ and VL": {
-            "holds": bool(v["min_distance_m"] > max(t["min_distance_m"], l["min_distance_m"]))
+            "holds": bool(v["min_distance_m"] > max(t["min_distance_m"], l["min_distance_m"])),
+            "value": {"min distance of VIC, TJ, VL [cm]": [100 * m["min_distance_m"] for m in paper3]},
         },
         "TJ has the largest tracking error": {
-            "holds": bool(t["max_tracking_error_m"] > max(v["max_tracking_error_m"], l["max_tracking_error_m"]))
+            "holds": bool(t["max_tracking_error_m"] > max(v["max_tracking_error_m"], l["max_tracking_error_m"])),
+            "value": {"max tracking error of VIC, TJ, VL [cm]": [100 * m["max_tracking_error_m"] for m in paper3]},
         },
     }
+    out["setup"] = {"dbar_C_m": rp.dbar_C_m, "d_m_m": vl.d_m}
     return out, extra
 
 
-def _plot_sim3(extra, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    for name, run in extra.items():
-        tr = run.trace
-        axes[0].plot(tr["t_s"], tr["min_obstacle_distance_m"] * 100, label=name)
-        axes[1].plot(tr["t_s"], tr["r_plus_norm"], label=name)
-        axes[2].plot(tr["t_s"], tr["tracking_error_m"] * 100, label=name)
-    for ax, lab in zip(axes, ("closest distance [cm]", "||r+||", "tracking error [cm]")):
-        ax.set_ylabel(lab)
-        ax.legend(fontsize=8)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle("Simulation 3 (Fig. 7): VIC vs TJ (34) vs VL (35)")
-    return [_save(fig, out / "sim3.png")]
-
-
-SIMS = {"sim1": (sim1, _plot_sim1), "sim2": (sim2, _plot_sim2), "sim3": (sim3, _plot_sim3)}
+SIMS = {"sim1": (sim1, figures.sim1_figure), "sim2": (sim2, figures.sim2_figure), "sim3": (sim3, figures.sim3_figure)}
 
 
 def reproduce(which: str, out_dir: Path, robot: RobotModel | None = None) -> dict[str, dict]:
@@ -368,10 +308,11 @@ def reproduce(which: str, out_dir: Path, robot: RobotModel | None = None) -> dic
     robot = robot or RobotModel()
     results = {}
     for name in names:
-        fn, plot = SIMS[name]
+        fn, draw = SIMS[name]
         metrics, extra = fn(robot)
-        metrics["figures"] = [p.name for p in plot(extra, out_dir)]
-        (out_dir / f"{name}.json").write_text(json.dumps(json_clean(metrics), indent=2, allow_nan=False))
+        metrics = json_clean(metrics)  # the figure shows the numbers exactly as the JSON has them
+        metrics["figures"] = [p.name for p in save(draw(metrics, extra), out_dir, name)]
+        (out_dir / f"{name}.json").write_text(json.dumps(metrics, indent=2, allow_nan=False))
         results[name] = metrics
     return results
 
