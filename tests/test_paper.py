@@ -57,12 +57,14 @@ def test_sim3_vic_vs_baselines(robot):
 
 
 def test_reproduce_cli_writes_json_and_png(tmp_path, monkeypatch):
-    monkeypatch.setattr(paper, "sim2", lambda robot=None: paper.sim2(robot, duration_s=0.02))
+    short = paper.sim2(duration_s=0.02)
+    monkeypatch.setitem(paper.SIMS, "sim2", (lambda robot=None: short, paper.SIMS["sim2"][1]))
     assert main(["reproduce", "sim2", "--out", str(tmp_path)]) == 0
     m = json.loads((tmp_path / "sim2.json").read_text())
-    assert "claims" in m and m["figures"] == ["sim2.png"]
+    assert "claims" in m and m["figures"] == ["sim2.png", "sim2.pdf"]
     png = (tmp_path / "sim2.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert (tmp_path / "sim2.pdf").read_bytes()[:4] == b"%PDF"
 
 
 def test_reproduce_cli_rejects_unknown(capsys):
