@@ -144,7 +144,7 @@ def test_labels_are_mathtext_with_units(figs):
     ylabels = {ax.get_ylabel() for ax in figs["sim3"].axes}
     assert r"closest distance $\|d_{\mathrm{closest}}\|$ [cm]" in ylabels and r"tracking error $\|x_r - x\|$ [cm]" in ylabels
     sim2_texts = set().union(*(_legend_texts(lg) for lg in _all_legends(figs["sim2"])))
-    assert any(t.startswith(r"$\varphi^{\prime}(r)$") for t in sim2_texts)
+    assert any(t.startswith(r"$\varphi^{\prime}(r) = \sigma(J_\varphi)$") for t in sim2_texts)
     titles = [ax.get_title(loc="left") for ax in figs["sim1"].axes if RISK in ax.get_ylabel()]
     assert titles == [f"({c}) " + r"$\sigma_{\mathrm{thre}}$ = " + f"$10^{{{k}}}$" for c, k in zip("abc", (-1, -3, -5))]
 
@@ -170,18 +170,19 @@ def _leaves(v) -> list:
 
 def _claim_texts(fig, i):
     by_gid = {t.get_gid(): t.get_text() for t in fig.findobj(Text) if t.get_gid()}
-    return by_gid[f"claim:{i}:tag"], by_gid[f"claim:{i}:text"]
+    return by_gid[f"claim:{i}:tag"], by_gid[f"claim:{i}:text"], by_gid.get(f"claim:{i}:value")
 
 
 def _check_box(fig, claims):
     for i, (claim, c) in enumerate(claims.items()):
-        tag, text = _claim_texts(fig, i)
+        tag, text, value = _claim_texts(fig, i)
         assert tag == ("PASS" if c["holds"] else "FAIL"), claim
-        assert text.startswith(math_text(claim)), (claim, text)
-        shown = _numbers(text.split("measured", 1)[1])
+        assert text == math_text(claim), (claim, text)
+        assert value.startswith("measured ")
+        shown = _numbers(value)
         for x in _leaves(c["value"]):  # each measured number, to the 3 digits shown
             k = next((j for j, y in enumerate(shown) if (y == x if isinstance(x, int) else y == pytest.approx(x, rel=5e-3, abs=1e-300))), None)
-            assert k is not None, (claim, x, text)
+            assert k is not None, (claim, x, value)
             shown.pop(k)
     with pytest.raises(KeyError):
         _claim_texts(fig, len(claims))  # one line per claim, no more
@@ -241,3 +242,20 @@ def test_math_text_and_values():
     assert format_value({"min distance of VIC, TJ [cm]": [33.766, 29.0]}) == "min distance of VIC, TJ: [33.8, 29.0] cm"
     assert format_value({"max ||r+||": 1.5368e-3, "final region": "S_Bo", "n": 4}) == (
         r"max $\|r_+\|$: $1.54\times10^{-3}$; final region: $S_{B_o}$; n: 4")
+
+
+def test_nothing_is_cut_off_and_claim_lines_do_not_overlap(figs):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    for name, fig in figs.items():
+        FigureCanvasAgg(fig).draw()
+        r = fig.canvas.get_renderer()
+        inside = fig.bbox.padded(1.0)
+        texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text()]
+        for artist in texts + _all_legends(fig):
+            box = artist.get_window_extent(r)
+            assert inside.contains(box.x0, box.y0) and inside.contains(box.x1, box.y1), (name, getattr(artist, "get_text", str)())
+        lines = [t.get_window_extent(r) for t in texts if (t.get_gid() or "").startswith("claim:")]
+        for i, a in enumerate(lines):
+            for b in lines[i + 1:]:
+                assert not a.overlaps(b), name

@@ -150,7 +150,7 @@ def floored(y, floor: float) -> tuple[np.ndarray, bool]:
 
 def floor_line(ax, floor: float, what: str):
     ax.axhline(floor, color="0.45", lw=0.7, ls=(0, (1, 1.5)), zorder=1,
-               label=f"floor {pow10(floor)}: {what} below it, and 0")
+               label=f"floor {pow10(floor)}: smaller {what}, and 0")
 
 
 def sci(x: float, digits: int = 3) -> str:
@@ -206,30 +206,35 @@ def format_value(v) -> str:
     return math_text(str(v))
 
 
-CLAIM_LINE_IN = 0.18  # height of one claim's line in the box
+CLAIM_LINE_IN = 0.17  # height of one line of text in the claims box
+_ROWS_PER_CLAIM = 2.2  # the claim, its measured value, a small gap
 _TAG_PT = 30  # the claim's text starts this far right of its PASS/FAIL tag
 
 
 def claims_height_in(claims: dict) -> float:
-    return (len(claims) + 1) * CLAIM_LINE_IN + 0.15
+    return (_ROWS_PER_CLAIM * len(claims) + 1.3) * CLAIM_LINE_IN + 0.12
 
 
 def claims_box(ax, claims: dict):
-    """The paper's claims as the JSON reports them: PASS/FAIL, the claim, the measured value.
-    One line per claim; the axes is tagged gid "claims", each line's texts "claim:<i>:tag|text"."""
+    """The paper's claims as the JSON reports them: PASS/FAIL, the claim and, under it, the
+    measured value. The axes is tagged gid "claims", each claim's texts "claim:<i>:tag|text|value"."""
     ax.set_axis_off()
     ax.set_gid("claims")
-    n = len(claims)
-    ax.annotate("The paper's claims on this arm (the numbers of the JSON report)", (0.0, 1.0), xycoords="axes fraction",
-                xytext=(4, -2), textcoords="offset points", va="top", fontweight="bold", fontsize=8)
+    rows = _ROWS_PER_CLAIM * len(claims) + 1.3
+
+    def put(text, row, dx_pt, **kw):
+        a = ax.annotate(text, (0.0, 1.0 - row / rows), xycoords="axes fraction", xytext=(dx_pt, -3),
+                        textcoords="offset points", va="top", annotation_clip=False, **{"fontsize": 7.5, **kw})
+        a.set_in_layout(False)  # the box keeps the full width; the text is sized to fit it
+
+    put("The paper's claims on this arm (the numbers of the JSON report)", 0, 4, fontweight="bold", fontsize=8)
     for i, (claim, c) in enumerate(claims.items()):
-        y = 1.0 - (i + 1.1) / (n + 1)
         ok = bool(c["holds"])
-        ax.annotate("PASS" if ok else "FAIL", (0.0, y), xycoords="axes fraction", xytext=(4, 0), textcoords="offset points",
-                    va="top", fontweight="bold", color="#1b7837" if ok else "#b2182b", fontsize=7.5, gid=f"claim:{i}:tag")
-        line = math_text(claim) + (f"  —  measured {format_value(c['value'])}" if "value" in c else "")
-        ax.annotate(line, (0.0, y), xycoords="axes fraction", xytext=(4 + _TAG_PT, 0), textcoords="offset points",
-                    va="top", fontsize=7.5, gid=f"claim:{i}:text")
+        row = 1.3 + _ROWS_PER_CLAIM * i
+        put("PASS" if ok else "FAIL", row, 4, fontweight="bold", color="#1b7837" if ok else "#b2182b", gid=f"claim:{i}:tag")
+        put(math_text(claim), row, 4 + _TAG_PT, gid=f"claim:{i}:text")
+        if "value" in c:
+            put("measured " + format_value(c["value"]), row + 1, 4 + _TAG_PT, gid=f"claim:{i}:value", color="0.2")
     ax.add_patch(_box_frame(ax))
 
 
@@ -248,6 +253,7 @@ def figure_with_claims(panels_height_in: float, claims: dict, title: str):
 
     box_in = claims_height_in(claims)
     fig = Figure(figsize=(WIDTH_IN, panels_height_in + box_in + 0.35), layout="constrained")
+    fig.get_layout_engine().set(w_pad=0.08)  # room for the outside legends' frames (the default 3 pt falls ~2 pt short)
     fig.suptitle(title, fontsize=9)
     panels, bottom = fig.subfigures(2, 1, height_ratios=[panels_height_in, box_in])
     claims_box(bottom.add_subplot(), claims)

@@ -91,7 +91,7 @@ def sim1_figure(metrics: dict, extra: dict):
 # ------------------------------------------------------------------------------- Fig. 6
 _SIM2_PANELS = (
     ("a", "sigma_r_min", r"$\sigma_{\mathrm{min}}(J_r)$", r"(a) near a singularity of $J_r$: $\|r_+\|$ large, $J_r$ almost singular, the task pushes toward the ball"),
-    ("b", "dphi_max", r"$\varphi^{\prime}(r)$, the singular value of $J_\varphi$",
+    ("b", "dphi_max", r"$\varphi^{\prime}(r) = \sigma(J_\varphi)$",
      r"(b) at the activation boundary: $r_+ \approx 0$, the task's target inside the ball"),
 )
 
@@ -120,13 +120,14 @@ def sim2_figure(metrics: dict, extra: dict):
         ax.plot(t, sj, color=SINGULAR_J_COLOR, ls=(0, (4, 2)), lw=0.9, label=r"$\sigma_{\mathrm{min}}(J)$, $J = J_\varphi J_r$ (left axis)")
         ax.axhline(sigma_thre, color="k", lw=0.8, ls=(0, (1, 1.5)), label=r"$\sigma_{\mathrm{thre}}$ = " + pow10(sigma_thre) + r" (applies to $\sigma(J)$)")
         if c1 or c2:
-            floor_line(ax, SINGULAR_FLOOR, "singular values")
+            floor_line(ax, SINGULAR_FLOOR, "values")
         ax.set_yscale("log")
         ax.set_ylabel("singular value", color=SINGULAR_COLOR)
         ax.set_title(title, loc="left")
         ax.tick_params(labelbottom=False)
+        ax.set_gid(f"panel:{key}")
         ax2 = ax.twinx()
-        ax2.set_gid("twin")
+        ax2.set_gid(f"twin:{key}")  # its curves are in the legend of panel:<key>
         _risk_axis(ax2, [(tr, _Risk)])
         ax2.yaxis.label.set_color(RISK_COLOR)
         handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
