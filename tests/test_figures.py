@@ -12,7 +12,15 @@ from matplotlib.text import Text
 from PIL import Image
 
 from app.sim import figure_style, paper
-from app.sim.figure_style import BOUNDARY_LABEL, BOUNDARY_SHADE, REGION_LABELS, controller_style, floored, format_value, math_text
+from app.sim.figure_style import (
+    BOUNDARY_LABEL,
+    BOUNDARY_SHADE,
+    REGION_LABELS,
+    controller_style,
+    floored,
+    format_value,
+    math_text,
+)
 
 RISK = r"$\|r_+\|$"
 

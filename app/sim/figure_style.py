@@ -12,6 +12,7 @@ sigma_i < sigma_thre (the boundary layer S_B = S_Bo u S_Bp, eq 26).
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,7 +84,7 @@ def controller_style(name: str) -> CurveStyle:
 
 
 # Two runs of the same controller (sim1's poses): shades of VIC's blue, dashes tell them apart.
-POSE_STYLES = (CurveStyle("#0072B2", "-", "pose 1"), CurveStyle("#56B4E9", (0, (4, 2)), "pose 2"))
+POSE_STYLES = (CurveStyle(_PAPER_CONTROLLERS["VIC"].color, "-", "pose 1"), CurveStyle("#56B4E9", (0, (4, 2)), "pose 2"))
 # Fig. 6's convention: blue = singular value, red = ||r_+||.
 SINGULAR_COLOR, SINGULAR_J_COLOR, RISK_COLOR = "#0072B2", "#56B4E9", "#D55E00"
 
@@ -166,8 +167,8 @@ def sci(x: float, digits: int = 3) -> str:
 
 def pow10(x: float) -> str:
     """A parameter that is a power of ten as ``10^{k}`` (mathtext), anything else as ``sci``."""
-    k = np.log10(x) if x > 0 else np.nan
-    return f"$10^{{{int(round(k))}}}$" if np.isfinite(k) and abs(k - round(k)) < 1e-9 else sci(x)
+    k = math.log10(x) if x > 0 else math.nan
+    return f"$10^{{{round(k)}}}$" if math.isfinite(k) and abs(k - round(k)) < 1e-9 else sci(x)
 
 
 # ------------------------------------------------------------------------------- claims box

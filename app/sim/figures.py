@@ -22,6 +22,7 @@ from app.sim.figure_style import (
     RISK_COLOR,
     SINGULAR_COLOR,
     SINGULAR_J_COLOR,
+    CurveStyle,
     controller_style,
     figure_with_claims,
     floor_line,
@@ -128,7 +129,7 @@ def sim2_figure(metrics: dict, extra: dict):
         ax.set_gid(f"panel:{key}")
         ax2 = ax.twinx()
         ax2.set_gid(f"twin:{key}")  # its curves are in the legend of panel:<key>
-        _risk_axis(ax2, [(tr, _Risk)])
+        _risk_axis(ax2, [(tr, CurveStyle(RISK_COLOR, "-", RISK + " (right axis)"))])
         ax2.yaxis.label.set_color(RISK_COLOR)
         handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
         if shaded:
@@ -141,10 +142,6 @@ def sim2_figure(metrics: dict, extra: dict):
     first.set_xlim(0, _end_s(tr))
     region_legend(panels, "region (25), in the strip under each panel; gaps in the blue lines: $S_o$, no active pair")
     return fig
-
-
-class _Risk:  # ||r_+|| in Fig. 6's red (a CurveStyle-like record)
-    color, linestyle, label = RISK_COLOR, "-", RISK + " (right axis)"
 
 
 # ------------------------------------------------------------------------------- Fig. 7

@@ -11,7 +11,8 @@ except sim3, whose gains the paper states (K_x = 10, B_x = 6.3246).
 
 Each function returns a JSON-able metrics dict; where this arm does not reproduce a claim of the
 paper the dict says so under ``claims`` (each claim with ``holds`` true/false), nothing is tuned
-per result.
+per result; each claim carries its measured ``value``. ``reproduce`` writes the JSON and the
+figure that ``app.sim.figures`` draws from the same metrics and runs (PNG at 200 dpi + PDF).
 """
 
 from __future__ import annotations
