@@ -154,7 +154,8 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
     def state():
         # the snapshot is plain JSON types already: serialise it once (FastAPI's generic encoder
         # walked it for 281 us per request; json.dumps takes ~80 us), strict JSON as before
-        return Response(json.dumps(engine.snapshot(), allow_nan=False), media_type="application/json")
+        snap = engine.snapshot()  # app.runtime.contracts.Snapshot; its wire form carries "tick"
+        return Response(json.dumps({} if snap is None else snap.to_json(), allow_nan=False), media_type="application/json")
 
     @app.get("/api/params")
     def get_params():

@@ -42,7 +42,7 @@ from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.runtime.controllers import ControllerFactory
 from app.runtime.loop_stats import LoopStats, sleep_until
-from app.runtime.publisher import SNAPSHOT_HZ, Publisher, capsules_json, tick_fields
+from app.runtime.publisher import SNAPSHOT_HZ, Publisher, build_snapshot, skeleton_status
 from app.runtime.recording import FORMAT, Recorder
 from app.runtime.state_buffer import RobotStateBuffer
 from app.runtime.workers import SkeletonWorker
@@ -97,7 +97,7 @@ class Engine:
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # (frame, source label) from sources
         self._cmds: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done Event, result holder)
         self._steps_idle = threading.Event()  # set while no "step" command is being worked off
-        self._snapshot: dict = {}
+        self._snapshot = None  # app.runtime.contracts.Snapshot (the first one is published below)
         self._recorder: Recorder | None = None
         self._last_frame = None
         self.simulated_person = bool(self.config.scenario)
@@ -236,7 +236,8 @@ class Engine:
         """Called by sources (any thread): the frame is applied at the next tick."""
         self._inbox.put((frame, source))
 
-    def snapshot(self) -> dict:
+    def snapshot(self):
+        """The newest :class:`~app.runtime.contracts.Snapshot` (immutable, swapped in whole)."""
         return self._snapshot
 
     def robot_state(self) -> dict:
@@ -560,33 +561,15 @@ class Engine:
         qd = self.qd if qd is None else qd
         stale_braking = self._stale_braking if stale_braking is None else stale_braking
         obstacles = self._obstacles if obstacles is None else obstacles
-        t = k * self.dt_s
-        status = self.human.status(t)
-        snap = {
-            "t_s": t,
-            "tick": k,
-            "running": self.running,
-            "stepping": self._steps_left,
-            "controller": self.params["controller"],
-            "task": self.params["task"],
-            "scenario": self.scenario_name,
-            "q": q.tolist(),
-            "qd": qd.tolist(),
-            "loop": self._loop_stats.summary(self.config.rate_hz, self.config.realtime),
-            "skeleton": {
-                "source": self.config.source,
-                "frame_age_s": None if self._last_frame_tick is None else (k - self._last_frame_tick) * self.dt_s,
-                "stale": self._is_stale(k),
-                "bodies": status.get("bodies", 0),
-                "frames": self._frames_applied,
-                "rejected": self.rejects.snapshot().to_json(),
-            },
-            "stale_braking": stale_braking,
-            "human": capsules_json(obstacles),
-            "recording": self.recording_status(),
-            "params": dict(self.params),
-        }
-        snap.update(tick_fields(self.robot, self._tick.risk_space, res, obstacles, stale_braking))
+        status = self.human.status(k * self.dt_s)
+        skeleton = skeleton_status(self.config.source, self.scenario_name, self.simulated_person, k, self.dt_s,
+                                   self._last_frame_tick, self.config.stale_after_s, tuple(status.get("bodies") or ()),
+                                   self._frames_applied, self.rejects.snapshot().to_json())
+        snap = build_snapshot(self.robot, self._tick.risk_space, res, tick=k, dt_s=self.dt_s, q=q, qd=qd,
+                              stale_braking=stale_braking, obstacles=obstacles, skeleton=skeleton, running=self.running,
+                              stepping=self._steps_left, params=self.params, scenario=self.scenario_name,
+                              loop=self._loop_stats.summary(self.config.rate_hz, self.config.realtime),
+                              recording=self.recording_status())
         self._snapshot = snap
 
 

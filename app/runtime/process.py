@@ -7,7 +7,9 @@ process the loop owns its interpreter; this module is the thin, one-way plumbing
 
 * commands go down a pipe and come back answered (errors included, re-raised here);
 * skeleton frames go down a queue (dropped and counted if the child falls behind);
-* the child pushes its latest snapshot up another pipe at ~30 Hz.
+* the child pushes its latest snapshot up another pipe at ~30 Hz, in its wire form
+  (:meth:`~app.runtime.contracts.Snapshot.to_json`); this side reads it back into a
+  :class:`~app.runtime.contracts.Snapshot`.
 
 :class:`EngineProcess` offers the same interface the API and the UI use on an in-process
 :class:`~app.runtime.engine.Engine`, so both work with either.
@@ -21,6 +23,7 @@ import threading
 import time
 
 from app.errors import RiskspaceError
+from app.runtime.contracts import SkeletonStatus, Snapshot
 from app.runtime.rt import demote_current_thread, promote_process
 from app.skeleton.format import RejectCounter, merge_reject_json
 
@@ -64,7 +67,7 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
             s = eng.snapshot()
             if s is not last:
                 try:
-                    snap_out.send(s)
+                    snap_out.send(s.to_json())
                 except (OSError, ValueError):
                     return
                 last = s
@@ -114,7 +117,9 @@ class EngineProcess:
         self.config = config
         self.rejects = RejectCounter()  # frames refused in this process (API, sources)
         self.dropped_frames = 0
-        self._snapshot: dict = {}
+        self._snapshot: Snapshot | None = None
+        self._first_snapshot = threading.Event()
+        self._merged = None  # (key, received snapshot, merged snapshot): snapshot() answers the same object
         self._proc.start()
         t0 = time.monotonic()
         while not self._cmd.poll(0.1):
@@ -133,6 +138,7 @@ class EngineProcess:
         self._alive = True
         self._rx = threading.Thread(target=self._receive_snapshots, name="snapshots", daemon=True)
         self._rx.start()
+        self._first_snapshot.wait(10.0)  # the child sends its first one at once: snapshot() is then never None
 
     # ---------------------------------------------------------------- plumbing
     def _call(self, name: str, *args, timeout_s: float = 10.0):
@@ -150,28 +156,37 @@ class EngineProcess:
     def _receive_snapshots(self):
         while True:
             try:
-                snap = self._snap_in.recv()
+                snap = Snapshot.from_json(self._snap_in.recv())
             except (EOFError, OSError):
                 self._alive = False
+                self._first_snapshot.set()
                 return
-            self.params = snap.get("params", self.params)
-            self.scenario_name = snap.get("scenario", self.scenario_name)
+            self.params = snap.params or self.params
+            self.scenario_name = snap.scenario
             self._snapshot = snap
+            self._first_snapshot.set()
 
     # ---------------------------------------------------------------- the Engine's interface
     @property
     def loop_alive(self) -> bool:
         return self._alive and self._proc.is_alive()
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> Snapshot | None:
         snap = self._snapshot
-        if not snap:
-            return snap
-        sk = dict(snap.get("skeleton", {}))
+        if snap is None:
+            return None
+        key = (id(snap), self.rejects.total, self.dropped_frames)
+        cached = self._merged
+        if cached is not None and cached[0] == key and cached[1] is snap:
+            return cached[2]  # the same object again: readers can tell a new snapshot by identity
+        sk = snap.skeleton
         # the sources count in this process, the loop's human model in its own: one tally of both
         queue_full = {"rejected": self.dropped_frames, "by_reason": {"queue_full": self.dropped_frames}} if self.dropped_frames else {}
-        sk["rejected"] = merge_reject_json(sk.get("rejected", {}), self.rejects.snapshot().to_json(), queue_full)
-        return {**snap, "skeleton": sk, "loop": {**snap.get("loop", {}), "process": "own process", "priority": self.priority}}
+        rejected = merge_reject_json(sk.rejected, self.rejects.snapshot().to_json(), queue_full)
+        out = snap.replace(skeleton=SkeletonStatus(sk.source, sk.state, sk.stale, sk.frame_age_s, sk.bodies, sk.frames, rejected),
+                           loop={**snap.loop, "process": "own process", "priority": self.priority})
+        self._merged = (key, snap, out)
+        return out
 
     def robot_state(self) -> dict:
         """Read straight from shared memory: no round trip to the loop's process."""

@@ -1,9 +1,13 @@
-"""The ~30 Hz snapshot: one tick's state, drawn into one dict for the API, the UI and the drives.
+"""The ~30 Hz snapshot: one tick's state, drawn into one :class:`~app.runtime.contracts.Snapshot`
+for the API, the UI and the drives.
 
 The loop offers ``(result, tick, q, qd, braking, obstacles)`` of the tick it just ran — nothing
 read later — and :class:`Publisher`'s thread (live) or the caller (headless) builds the snapshot
 from exactly that, so every part of a snapshot (pose, capsules, risk lines, region, pairs) is of
-one tick. Active pairs are :class:`~app.runtime.contracts.ActivePair` records in their wire form.
+one tick. Active pairs are :class:`~app.runtime.contracts.ActivePair` records.
+
+The labels say what is true (:func:`skeleton_status`): a simulated person is never stale, a live
+source before its first frame is "waiting", and the source names the scenario that runs now.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import numpy as np
 
 from app.control.regions import REGION_WORDS
 from app.geometry.capsules import ObstacleCapsules
-from app.runtime.contracts import active_pairs
+from app.runtime.contracts import HumanCapsules, SkeletonStatus, Snapshot, active_pairs
 from app.runtime.rt import demote_current_thread
 
 SNAPSHOT_HZ = 30.0
@@ -52,29 +56,55 @@ class Publisher:
             time.sleep(1.0 / (2 * SNAPSHOT_HZ))
 
 
+def skeleton_status(config_source: str, scenario: str | None, simulated: bool, tick: int, dt_s: float,
+                    last_frame_tick: int | None, stale_after_s: float, bodies: tuple, frames: int, rejected: dict) -> SkeletonStatus:
+    """The tracking line of a snapshot at ``tick``. A simulated person is never stale and its
+    source is the scenario loaded now (``sim:NAME``); a live source with no frame yet is
+    "waiting" (and stale for the loop, which holds the arm); otherwise stale after ``stale_after_s``."""
+    age = None if last_frame_tick is None else max(0, tick - last_frame_tick) * dt_s
+    if simulated:
+        source = f"sim:{scenario}" if scenario else config_source
+        return SkeletonStatus(source, "simulated", False, age, bodies, frames, rejected)
+    stale = age is None or age > stale_after_s
+    state = "waiting" if last_frame_tick is None else ("stale" if stale else "tracking")
+    return SkeletonStatus(config_source, state, stale, age, bodies, frames, rejected)
+
+
+def build_snapshot(robot, risk_space, res, *, tick: int, dt_s: float, q, qd, stale_braking: bool,
+                   obstacles: ObstacleCapsules, skeleton: SkeletonStatus, running: bool, stepping: int, params: dict,
+                   scenario: str | None, loop: dict, recording: dict) -> Snapshot:
+    """The snapshot of tick ``tick``: the pose, the people and the tick's result, all of that tick."""
+    return Snapshot(tick=int(tick), t_s=tick * dt_s, q_rad=np.array(q, dtype=float), qd_rad_s=np.array(qd, dtype=float),
+                    running=bool(running), stepping=int(stepping), controller=str(params["controller"]),
+                    task=str(params["task"]), scenario=scenario, loop=loop, skeleton=skeleton,
+                    stale_braking=bool(stale_braking), human=HumanCapsules.of(obstacles), recording=recording,
+                    params=dict(params), **tick_fields(robot, risk_space, res, obstacles, stale_braking))
+
+
 def tick_fields(robot, risk_space, res, obstacles: ObstacleCapsules, braking: bool) -> dict:
-    """The part of a snapshot that comes from one tick's result (the law, the risk, the task)."""
+    """The :class:`Snapshot` fields that come from one tick's result (the law, the risk, the task)."""
     if res is None:
         return {"region": "S_o", "region_words": "stopped: no fresh skeleton" if braking else REGION_WORDS["S_o"],
-                "sigma": [], "sigma_min": None, "psi": [], "fault": None, "ssm_margin_m": None,
+                "sigma": (), "sigma_min": None, "psi": (), "fault": None, "ssm_margin_m": None,
                 "ssm_scale": 0.0 if braking else 1.0}
     out, risk, task = res.out, res.risk, res.task
     snap = {
-        "region": out.region, "region_words": REGION_WORDS[out.region], "sigma": out.sigma.tolist(),
-        "sigma_min": None if not out.sigma.size else float(out.sigma.min()), "psi": out.psi.tolist(), "b_f": out.b_f,
-        "saturated": out.saturated, "saturation": out.saturation.to_json(robot.joint_names), "fault": out.fault,
-        "ssm_margin_m": finite(res.ssm.margin_m), "ssm_scale": res.ssm.scale,
+        "region": out.region, "region_words": REGION_WORDS[out.region], "sigma": tuple(out.sigma.tolist()),
+        "sigma_min": None if not out.sigma.size else float(out.sigma.min()), "psi": tuple(out.psi.tolist()),
+        "b_f": float(out.b_f), "saturated": bool(out.saturated), "saturation": out.saturation.to_json(robot.joint_names),
+        "fault": out.fault, "ssm_margin_m": finite(res.ssm.margin_m), "ssm_scale": float(res.ssm.scale),
     }
     if risk is not None:
         tab = risk_space.table(obstacles.count)
         snap.update(
-            r_plus_norm=risk.r_plus_norm,
+            r_plus_norm=float(risk.r_plus_norm),
             min_distance_m=finite(risk.min_obstacle_distance_m),
             min_self_distance_m=finite(risk.min_self_distance_m),
-            active=[a.to_json() for a in active_pairs(robot, tab, risk, obstacles.labels)],
+            active=tuple(active_pairs(robot, tab, risk, obstacles.labels)),
         )
     if task is not None:
-        snap.update(tool_m=task.x_m.tolist(), target_m=task.ref.x_m.tolist(), tracking_error_m=task.tracking_error_m)
+        snap.update(tool_m=tuple(task.x_m.tolist()), target_m=tuple(task.ref.x_m.tolist()),
+                    tracking_error_m=float(task.tracking_error_m))
     return snap
 
 
