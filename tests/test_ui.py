@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.runtime.contracts import ActivePair, Snapshot
 from app.ui.plots import History
 from app.ui.scene import capsule_instances, pair_risks, quat_z_to, risk_rgb, srgb_to_linear
 from app.ui.status import badge_html, status_html
@@ -79,6 +80,7 @@ def test_pair_risks_colour_the_right_capsules():
         {"robot_capsule": "link3#0", "other": "link6#0", "kind": 1, "r": 0.1, "x_robot": [0, 0, 1], "x_other": [0, 0.1, 1]},
         {"robot_capsule": "elbow", "other": "upper_limit", "kind": 3, "r": 0.9, "x_robot": None, "x_other": None},
     ]
+    active = [ActivePair.from_json(a) for a in active]  # the records the snapshot carries
     risk_h, risk_r, p0, p1, cols, best = pair_risks(active, labels, robot, 2, 5)
     assert np.isnan(risk_h[0]) and risk_h[1] == 0.5
     assert risk_r[3] == 0.3 and risk_r[4] == 0.5 and risk_r[2] == 0.1 and np.isnan(risk_r[0])
@@ -95,23 +97,24 @@ def test_pair_risks_on_a_real_snapshot():
     for _ in range(40):
         eng.run_ticks(50)
         snap = eng.snapshot()
-        people = [a for a in snap.get("active") or () if a["kind"] == 0]
+        people = [a for a in snap.active or () if a.kind == 0]
         if people:
-            n_h = len(snap["human"]["a"])
-            risk_h, *_ = pair_risks(snap["active"], snap["human"]["labels"], caps, n_h, len(caps))
-            assert np.nanmax(risk_h) == max(a["r"] for a in people)
+            risk_h, *_ = pair_risks(snap.active, snap.human.labels, caps, snap.human.count, len(caps))
+            assert np.nanmax(risk_h) == max(a.r for a in people)
             hit += 1
     assert hit > 0
 
 
 def test_status_texts_from_any_snapshot():
-    assert "STARTING" in badge_html({}) and "waiting" in status_html({})
+    assert "STARTING" in badge_html(None) and "waiting" in status_html(None)
     snap = {"region": "S_Bo", "region_words": "boundary layer: avoidance blends in with the task", "running": True,
             "r_plus_norm": 0.0123, "min_distance_m": 0.18, "sigma_min": 0.004, "params": {"sigma_thre": 0.01, "dbar_C_m": 0.25},
-            "active": [{"pair": "link5#0~obstacle10", "kind": 0, "r": 0.28, "r_plus": 0.007, "x_robot": [0, 0, 1], "x_other": [0.2, 0, 1]},
-                       {"pair": "elbow:upper_limit", "kind": 3, "r": 0.1, "r_plus": 0.0003, "x_robot": None, "x_other": None}],
+            "active": [{"robot_capsule": "link5#0", "other": "obstacle10", "kind": 0, "r": 0.28, "r_plus": 0.007,
+                        "x_robot": [0, 0, 1], "x_other": [0.2, 0, 1]},
+                       {"robot_capsule": "elbow", "other": "upper_limit", "kind": 3, "r": 0.1, "r_plus": 0.0003,
+                        "x_robot": None, "x_other": None}],
             "loop": {"rate_hz": 1000, "ticks": 1000, "overruns": 30}, "skeleton": {"source": "udp:0.0.0.0:9000", "stale": True,
-                                                                               "frame_age_s": 0.5, "bodies": [1]}}
+                                                                               "state": "stale", "frame_age_s": 0.5, "bodies": [1]}}
     b = badge_html(snap)
     assert "BOUNDARY LAYER" in b and "blends" in b
     s = status_html(snap, measured_rate_hz=998.0)
@@ -123,10 +126,10 @@ def test_status_texts_from_any_snapshot():
 def test_history_window_and_reset():
     h = History(maxlen=None)
     for k in range(400):
-        h.append({"t_s": k / 30.0, "region": "S_Bo" if k % 2 else "S_o", "r_plus_norm": 0.1})
+        h.append(Snapshot.from_json({"t_s": k / 30.0, "region": "S_Bo" if k % 2 else "S_o", "r_plus_norm": 0.1}))
     w = h.window()
     assert w.shape[0] in (300, 301) and 9.95 <= w[-1, 0] - w[0, 0] <= 10.0
-    h.append({"t_s": 0.0})  # reset: time went back
+    h.append(Snapshot.from_json({"t_s": 0.0}))  # reset: time went back
     assert len(h.rows) == 1
 
 
@@ -168,9 +171,9 @@ def test_replay_frames_match_replay(tmp_path):
     assert data.identical and ref.identical
     assert np.array_equal(data.final_q, ref.engine.q) and data.report == ref.report
     assert 50 <= len(data.frames) <= 80 and all(np.diff(data.times) > 0)  # ~30 Hz over 2 s
-    assert any(f["params"]["k_r"] == 150.0 for f in data.frames)
+    assert any(f.params["k_r"] == 150.0 for f in data.frames)
     whatif = collect_frames(run, {"k_r": 150.0})
-    assert whatif.max_state_diff_rad > 0 and all(f["params"]["k_r"] == 150.0 for f in whatif.frames)
+    assert whatif.max_state_diff_rad > 0 and all(f.params["k_r"] == 150.0 for f in whatif.frames)
 
 
 # ---------------------------------------------------------------------------- browser

@@ -34,7 +34,7 @@ import viser
 from app.api.security import OriginPolicy, is_loopback
 from app.robot.model import RobotModel
 from app.runtime import params as P
-from app.ui import guard
+from app.ui import guard, page
 from app.ui.drives import DriveMonitor, DrivePanel, drives_armed
 from app.ui.plots import History, PlotsView
 from app.ui.scene import SceneView
@@ -42,6 +42,7 @@ from app.ui.status import badge_html, status_html
 from app.ui.tuning import CommandWorker, Job, TuningPanel
 
 FRAME_HZ = 30.0
+STARTING_WORDS = "compiling the control kernels (first run only, about 20 s); this page fills in by itself"
 MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two frames
 STATIC_DIR = Path(__file__).with_name("static")
 
@@ -135,13 +136,34 @@ class UiServer:
         change needs it too (default: when bound beyond loopback); ``allow_origins`` /
         ``allow_hosts``: beyond the server's own (see :mod:`app.api.security`); ``clock``: for the
         arm confirmation's time-out."""
+        self._open(host, port, token, lock_changes, allow_origins, allow_hosts, clock)
+        self.attach(engine, drives=drives, api_url=api_url, recordings_dir=recordings_dir)
+
+    @classmethod
+    def starting(cls, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
+                 lock_changes: bool | None = None, allow_origins=(), allow_hosts=(), clock=time.monotonic,
+                 what: str = STARTING_WORDS) -> "UiServer":
+        """The page up before the engine is: it says "starting…" (``what``, and the seconds since)
+        while the control kernels compile on a first run; :meth:`attach` then fills it in, on the
+        same port and websocket (the open page needs no reload)."""
+        self = cls.__new__(cls)
+        self._open(host, port, token, lock_changes, allow_origins, allow_hosts, clock)
+        self._starting_what = what
+        self._starting_t0 = time.monotonic()
+        self.badge.content = starting_html(what, 0.0)
+        self._starting_thread = threading.Thread(target=self._tick_starting, name="ui-starting", daemon=True)
+        self._starting_thread.start()
+        return self
+
+    def _tick_starting(self):
+        while not self._stop.wait(1.0) and not self._attached:
+            self.badge.content = starting_html(self._starting_what, time.monotonic() - self._starting_t0)
+
+    def _open(self, host, port, token, lock_changes, allow_origins, allow_hosts, clock):
         import secrets
 
-        self.engine = engine
         self.token = token or secrets.token_urlsafe(18)
-        self.drives = drives
-        self.api_url = api_url
-        self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else None
+        self._clock = clock
         policy = OriginPolicy(host, allow_origins, allow_hosts)  # raises on a malformed --allow-host
         guard.check_installed()  # Origin/Host in front of viser's websocket, or no UI at all
         if lock_changes is None:
@@ -151,9 +173,12 @@ class UiServer:
         self._open_to_all: set[str] = set()  # shared widgets every browser may use (STOP)
         self._read_only_sends: dict[int, tuple[object, int]] = {}  # locked browsers: (client, sends left)
         self._read_only_lock = threading.Lock()
+        self._attached = False
+        self._stop = threading.Event()
         self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
         self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
         guard.register_policy(self.port, policy)
+        page.register_title(self.port, "riskspace")
         # before any widget exists: a browser that connects while the page is being built is gated too
         guard.install_message_filter(self.server, self.gate.may_change, allowed_uuids=lambda: self._open_to_all,
                                      on_refused=self._refused)
@@ -164,9 +189,20 @@ class UiServer:
             raise
         self.host = host
         self.url = f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
+        setup_theme(self.server)
+        self.badge = self.server.gui.add_html(badge_html(None))  # first: it says "starting" until attach()
+
+    def attach(self, engine, drives=None, api_url: str | None = None, recordings_dir: Path | str | None = None):
+        """Build the page around ``engine`` (an in-process Engine or an EngineProcess) and start drawing."""
+        if self._attached:
+            raise RuntimeError("the UI is attached to an engine already")
+        self._attached = True
+        self.engine = engine
+        self.drives = drives
+        self.api_url = api_url
+        self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else None
         self.robot = RobotModel()
         self.history = History()
-        self._stop = threading.Event()
         self._last_snap = None
         self._rate = _RateMeter()
         self.errors: list[str] = []  # frame errors (kept, not raised: the UI must not die)
@@ -174,17 +210,16 @@ class UiServer:
         self.monitor = DriveMonitor(drives)
         server = self.server
         gui = server.gui
-        setup_theme(server)
         with server.atomic():
+            self.badge.content = badge_html(engine.snapshot())
             self.scene = SceneView(server, self.robot)
-            # --- always visible: state badge, STOP, run line
-            self.badge = gui.add_html(badge_html({}))
+            # --- always visible: state badge (above), STOP, run line
             self.stop_button = gui.add_button("STOP", color="red", icon=viser.Icon.HAND_STOP,
                                               hint="disarm the drives at once (estop) and pause the controller")
             self.runline = gui.add_html("")
             tabs = gui.add_tab_group()
             with tabs.add_tab("Status", viser.Icon.GAUGE):
-                self.status = gui.add_html(status_html({}))
+                self.status = gui.add_html(status_html(None))
             with tabs.add_tab("Tune", viser.Icon.ADJUSTMENTS):
                 self.message = gui.add_html(_msg_html(None, "changes go through the same validation as the HTTP API"))
                 self.tuning = TuningPanel(gui, engine, self.worker, self.message, gate=self.gate, refuse=self._locked,
@@ -193,7 +228,7 @@ class UiServer:
                 self._build_run(gui)
             with tabs.add_tab("Drives", viser.Icon.ENGINE):
                 self.drive_panel = DrivePanel(gui, drives, self.monitor, self.gate, engine, self._notify, self.robot.joint_names,
-                                              clock=clock, offer_token=self._offer_token)
+                                              clock=self._clock, offer_token=self._offer_token)
             with tabs.add_tab("Help", viser.Icon.HELP):
                 gui.add_markdown(help_markdown())
             self.tabs = tabs
@@ -207,16 +242,19 @@ class UiServer:
         self._open_to_all.add(self.stop_button._impl.uuid)
         if self.gate.active:
             server.on_client_connect(self._add_unlock)
+            for client in server.get_clients().values():  # browsers that came while the page said "starting"
+                self._add_unlock(client)
         server.on_client_disconnect(self._forget)
         self._thread = threading.Thread(target=self._run, name="ui-frames", daemon=True)
         self._thread.start()
+        return self
 
     # ------------------------------------------------------------------ Run tab
     def _build_run(self, gui):
         from app.sim.scenarios import list_scenarios
 
         scen = [s["name"] for s in list_scenarios()]
-        cur = getattr(self.engine, "scenario_name", None) or (self.engine.snapshot() or {}).get("scenario")
+        cur = getattr(self.engine, "scenario_name", None) or _field(self.engine.snapshot(), "scenario")
         options = tuple(scen) if cur in scen or cur is None else (cur, *scen)
         if cur is None:
             options = ("(live source)", *scen)
@@ -245,7 +283,7 @@ class UiServer:
             if refused:
                 self._locked(event.client)
             if refused or self._refuse_armed(event.client, f"scenario {self.scenario.value}"):
-                cur = (self.engine.snapshot() or {}).get("scenario")
+                cur = _field(self.engine.snapshot(), "scenario")
                 if cur in self.scenario.options:
                     self.scenario.value = cur
                 return
@@ -261,7 +299,7 @@ class UiServer:
                 return
             steps = None
             if action == "step":
-                rate = ((self.engine.snapshot() or {}).get("loop") or {}).get("rate_hz") or 1000.0
+                rate = (_field(self.engine.snapshot(), "loop") or {}).get("rate_hz") or 1000.0
                 steps = max(1, int(round(float(rate) * 0.1)))
             self.worker.submit(Job(action, lambda: self.engine.run_action(action, steps) and None, client=event.client))
 
@@ -269,7 +307,7 @@ class UiServer:
         def _(event):
             if not self.gate.allowed(event):
                 return self._locked(event.client)
-            rec = (self.engine.snapshot() or {}).get("recording") or {}
+            rec = _field(self.engine.snapshot(), "recording") or {}
             if rec.get("active"):
                 self.worker.submit(Job("stop recording", self._stop_recording, client=event.client))
             else:
@@ -425,24 +463,18 @@ class UiServer:
             self._stop.wait(max(delay, MIN_GAP_S))
 
     def _frame(self, k: int):
-        snap = self.engine.snapshot() or {}
-        new = snap is not self._last_snap and bool(snap)
+        snap = self.engine.snapshot()
+        new = snap is not None and snap is not self._last_snap
         slow = k % 3 == 0
         if not new and not slow:
             return
         with self.server.atomic():
             if new:
-                self._last_snap = snap
-                self.scene.update(snap)
-                self.history.append(snap)
-                self._rate.add(snap.get("tick"), snap.get("t_s"))
-            if slow:
-                self.badge.content = badge_html(snap)
-                self.runline.content = _runline(snap, self.drives is not None and bool((self.monitor.status or {}).get("armed")))
-                self.status.content = status_html(snap, self._rate.rate_hz(), self.monitor.status, self.drives is not None)
+                self._draw(snap)
+            if slow and self._last_snap is not None:
                 self.plots.update(self.history.window())
                 self.tuning.poll(dict(self.engine.params))
-                self._sync_run(snap)
+                self._sync_run(self._last_snap)
                 with self._read_only_lock:
                     for cid, (client, left) in list(self._read_only_sends.items()):
                         if self.gate.may_change(cid) or left <= 0:
@@ -453,12 +485,33 @@ class UiServer:
             if k % 15 == 0:
                 self.drive_panel.poll()
 
-    def _sync_run(self, snap: dict):
-        rec = snap.get("recording") or {}
+    def _draw(self, snap):
+        """One snapshot, one view: the scene (meshes, capsules, people, risk lines, label), the
+        badge, the run line and the Status panel (its pair table, ``scene tick N``) all from
+        ``snap``, inside the caller's ``server.atomic()``. A reset or a new scenario (the tick
+        goes back) clears the plots' history and the tool trail."""
+        prev = self._last_snap
+        if prev is not None and snap.tick < prev.tick:
+            self.history.clear()
+            self.scene.clear_trails()
+            self.plots.update(self.history.window())
+        if not self.scene.update(snap):
+            return
+        self._last_snap = snap
+        self.history.append(snap)
+        self._rate.add(snap.tick, snap.t_s)
+        armed = self.drives is not None and bool((self.monitor.status or {}).get("armed"))
+        self.badge.content = badge_html(snap)
+        self.runline.content = _runline(snap, armed)
+        self.status.content = status_html(snap, self._rate.rate_hz(), self.monitor.status, self.drives is not None,
+                                          scene_tick=self.scene.tick)
+
+    def _sync_run(self, snap):
+        rec = snap.recording
         label = "stop recording" if rec.get("active") else "start recording"
         if self.record_button.label != label:
             self.record_button.label = label
-        cur = snap.get("scenario")
+        cur = snap.scenario
         if cur and cur in self.scenario.options and self.scenario.value != cur:
             self.scenario.value = cur
 
@@ -470,12 +523,14 @@ class UiServer:
     # ------------------------------------------------------------------ life cycle
     def stop(self):
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
-        self.worker.stop()
-        self.monitor.stop()
+        if self._attached:
+            if self._thread.is_alive():
+                self._thread.join(2.0)
+            self.worker.stop()
+            self.monitor.stop()
         self.server.stop()
         guard.unregister_policy(self.port)
+        page.unregister_title(self.port)
 
 
 class _RateMeter:
@@ -508,17 +563,28 @@ def _msg_html(ok, text: str) -> str:
     return f"<div style='font-size:.85em;color:{colour};padding:0 10px 4px;font-weight:600'>{mark} {html.escape(text)}</div>"
 
 
-def _runline(snap: dict, armed: bool) -> str:
-    if not snap:
+def _field(snap, name: str):
+    """A field of a snapshot that may not exist yet (None before the first)."""
+    return None if snap is None else getattr(snap, name)
+
+
+def starting_html(what: str, elapsed_s: float) -> str:
+    """The badge while the engine starts (before the first snapshot)."""
+    return (f"<div style='background:#868e96;color:#fff;border-radius:8px;padding:8px 10px;margin:2px 0 6px 0'>"
+            f"<div style='font-weight:700;font-size:1.05em;letter-spacing:.3px'>STARTING… {elapsed_s:.0f} s</div>"
+            f"<div style='font-size:.85em;line-height:1.25em'>{html.escape(what)}</div></div>")
+
+
+def _runline(snap, armed: bool) -> str:
+    if snap is None:
         return ""
-    state = "running" if snap.get("running") else "paused"
-    t = snap.get("t_s")
-    parts = [f"<b>{state}</b>", f"t = {t:.1f} s" if isinstance(t, (int, float)) else "",
-             f"controller {html.escape(str(snap.get('controller', '?')))}",
+    state = "running" if snap.running else "paused"
+    parts = [f"<b>{state}</b>", f"t = {snap.t_s:.1f} s", f"controller {html.escape(str(snap.controller))}",
              "<span style='color:#c92a2a;font-weight:700'>DRIVES ARMED</span>" if armed else "simulated arm"]
-    if (snap.get("skeleton") or {}).get("stale"):
+    if snap.skeleton.state == "stale":  # a live source gone quiet; never a simulated person, never before a first frame
         parts.append("<span style='background:#c92a2a;color:#fff;padding:0 5px;border-radius:3px;font-weight:700'>SKELETON STALE</span>")
-    rec = snap.get("recording") or {}
-    if rec.get("active"):
+    elif snap.skeleton.state == "waiting":
+        parts.append("<span style='color:#868e96'>waiting for the first frame</span>")
+    if snap.recording.get("active"):
         parts.append("<span style='color:#c92a2a'>● REC</span>")
     return "<div style='font-size:.85em;color:#495057;padding:0 2px 4px'>" + " · ".join(p for p in parts if p) + "</div>"

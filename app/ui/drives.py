@@ -425,7 +425,8 @@ class DrivePanel:
 
     def _q_now(self):
         try:
-            return (self.engine.snapshot() or {}).get("q")
+            snap = self.engine.snapshot()
+            return None if snap is None else snap.q_rad
         except Exception:  # noqa: BLE001
             return None
 

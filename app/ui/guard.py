@@ -33,6 +33,7 @@ from viser import _messages as vm
 from viser.infra import _infra
 
 from app.api.security import OriginPolicy
+from app.ui import page
 
 _policies: dict[int, OriginPolicy] = {}
 _lock = threading.Lock()
@@ -67,7 +68,10 @@ def _guarded_request(inner):
         v = verdict(request.headers, connection.local_address)
         if v is not None:
             return connection.respond(v[0], v[1] + "\n")
-        return inner(connection, request) if inner is not None else None
+        resp = inner(connection, request) if inner is not None else None
+        if resp is not None:  # the page itself: riskspace's title (app.ui.page)
+            resp = page.rewrite(resp, connection.local_address[1] if connection.local_address else 0)
+        return resp
 
     process_request.riskspace_guard = True
     return process_request

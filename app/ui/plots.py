@@ -28,12 +28,14 @@ def _f(x) -> float:
     return v
 
 
-def snapshot_row(snap: dict) -> tuple:
-    p = snap.get("params") or {}
+def snapshot_row(snap, t_s: float | None = None) -> tuple:
+    """One row of :data:`COLUMNS` from a :class:`~app.runtime.contracts.Snapshot` (at ``t_s``,
+    by default the snapshot's own time)."""
+    p = snap.params
     return (
-        _f(snap.get("t_s")), _f(snap.get("r_plus_norm")), _f(snap.get("min_distance_m")), _f(p.get("dbar_C_m")),
-        _f(snap.get("sigma_min")), _f(p.get("sigma_thre")), _f(snap.get("tracking_error_m")),
-        float(REGION_INDEX.get(snap.get("region", "S_o"), 0)),
+        _f(snap.t_s if t_s is None else t_s), _f(snap.r_plus_norm), _f(snap.min_distance_m), _f(p.get("dbar_C_m")),
+        _f(snap.sigma_min), _f(p.get("sigma_thre")), _f(snap.tracking_error_m),
+        float(REGION_INDEX.get(snap.region, 0)),
     )
 
 
@@ -45,8 +47,12 @@ class History:
         self.rows: list[tuple] = []
         self.times: list[float] = []
 
-    def append(self, snap: dict) -> None:
-        row = snapshot_row(snap)
+    def clear(self) -> None:
+        self.rows.clear()
+        self.times.clear()
+
+    def append(self, snap, t_s: float | None = None) -> None:
+        row = snapshot_row(snap, t_s)
         t = row[0]
         if not np.isfinite(t):
             return
@@ -111,8 +117,13 @@ class PlotsView:
         ("track", "tracking error [m]", (_series("‖x − x_ref‖", "#e8590c", 2.0),), False),
     )
 
+    EMPTY_NOTE = ("<div style='font-size:.85em;color:#868e96;padding:4px 8px'>the plots start with the run's first "
+                  "samples (start the run, or play the recording)</div>")
+
     def __init__(self, gui, aspect: float = 2.1):
         self.handles = {}
+        self.note = gui.add_html(self.EMPTY_NOTE)
+        self.shown = False  # no plot before two samples: no empty 0-100 axes
         self._r_exp = 0
         empty = np.zeros(2)
         x = np.array([-WINDOW_S, 0.0])
@@ -121,11 +132,24 @@ class PlotsView:
             data = (x,) + tuple(empty for _ in series) + (empty, empty)
             scales = {"x": {"time": False, "range": (-WINDOW_S, 0.0)}, "band": {"auto": False, "range": (0.0, 1.0)}}
             self.handles[key] = gui.add_uplot(data, all_series, title=title, scales=scales, aspect=aspect,
-                                              legend={"show": True, "live": False}, cursor={"show": True})
+                                              legend={"show": True, "live": False}, cursor={"show": True},
+                                              visible=False)
+
+    def _show(self, on: bool) -> None:
+        if on == self.shown:
+            return
+        self.shown = on
+        self.note.visible = not on
+        for h in self.handles.values():
+            h.visible = on
 
     def update(self, rows: np.ndarray, t_now: float | None = None) -> None:
+        """Draw ``rows`` (a window of :class:`History`); fewer than two (a reset, frame 1 of a
+        replay) hide the plots and say why, rather than leave the old curves or empty axes."""
         if rows.shape[0] < 2:
+            self._show(False)
             return
+        self._show(True)
         t_now = rows[-1, 0] if t_now is None else t_now
         x = rows[:, 0] - t_now
         col = {c: rows[:, i] for i, c in enumerate(COLUMNS)}

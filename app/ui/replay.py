@@ -5,7 +5,7 @@ Two steps, kept apart so each is simple and checkable:
 1. :func:`collect_frames` re-runs the recording headless, exactly as :func:`app.runtime.replay.replay`
    does (same engine from :func:`~app.runtime.replay.make_engine`, same inputs at the same ticks,
    same ``--set`` overrides), and keeps the engine's snapshot every ~33 ms of robot time — the
-   same dicts the live UI reads. ``tests/test_ui.py`` checks that its final state equals
+   same :class:`~app.runtime.contracts.Snapshot` records the live UI reads. ``tests/test_ui.py`` checks that its final state equals
    ``replay()``'s bit for bit.
 2. :class:`ReplayViewer` serves those frames with the live UI's scene, status and plots, plus a
    timeline: play/pause, scrub, speed, step. Nothing is computed while watching.
@@ -26,22 +26,19 @@ import viser
 
 from app.runtime.recording import RecordingError, read_recording
 from app.runtime.replay import apply_event, make_engine
-from app.ui import guard
+from app.ui import guard, page
 from app.ui.app import help_markdown, setup_theme
 from app.ui.plots import History, PlotsView
 from app.ui.scene import SceneView
 from app.ui.status import badge_html, status_html
 
-KEEP = ("t_s", "tick", "running", "controller", "task", "scenario", "q", "qd", "region", "region_words", "sigma_min",
-        "psi", "b_f", "saturated", "fault", "r_plus_norm", "min_distance_m", "min_self_distance_m", "active", "tool_m",
-        "target_m", "tracking_error_m", "stale_braking", "skeleton", "human", "params", "loop")
 SPEEDS = ("0.1×", "0.25×", "0.5×", "1×", "2×", "4×")
 
 
 @dataclass
 class ReplayFrames:
-    frames: list[dict]
-    times: list[float]
+    frames: list  # app.runtime.contracts.Snapshot, ~30 Hz of robot time
+    times: list[float]  # the timeline's time of each (monotonic across a recorded reset)
     report: dict
     meta: dict
     overrides: dict
@@ -59,27 +56,13 @@ class ReplayFrames:
         return (self.times[-1] - self.times[0]) if self.times else 0.0
 
 
-def _compact(snap: dict, prev: dict | None) -> dict:
-    out = {k: snap[k] for k in KEEP if k in snap}
-    if prev is not None and out.get("params") == prev.get("params"):
-        out["params"] = prev["params"]  # one dict for a run of identical parameters
-    h = snap.get("human") or {}
-    out["human"] = {"a": np.asarray(h.get("a", []), np.float32).reshape(-1, 3),
-                    "b": np.asarray(h.get("b", []), np.float32).reshape(-1, 3),
-                    "radius": np.asarray(h.get("radius", []), np.float32).reshape(-1),
-                    "labels": tuple(h.get("labels") or ())}
-    if prev is not None and out["human"]["labels"] == prev["human"]["labels"]:
-        out["human"]["labels"] = prev["human"]["labels"]
-    return out
-
-
 def collect_frames(path, overrides: dict | None = None, progress: bool = False) -> ReplayFrames:
     """Re-run the recording (as :func:`app.runtime.replay.replay`) and keep its ~30 Hz snapshots."""
     rec = read_recording(Path(path))
     overrides = dict(overrides or {})
     eng = make_engine(rec, overrides)
     end_tick = rec.report["tick"] if rec.report else None
-    frames: list[dict] = []
+    frames: list = []
     times: list[float] = []
     last = [None]
     compared, max_diff, identical = 0, 0.0, True
@@ -94,15 +77,14 @@ def collect_frames(path, overrides: dict | None = None, progress: bool = False) 
 
     def keep():
         s = eng.snapshot()
-        if s is not last[0] and s:
+        if s is not last[0] and s is not None:
             last[0] = s
-            c = _compact(s, frames[-1] if frames else None)
-            if times and c["t_s"] < times[-1]:  # a recorded reset: time starts again; keep the timeline monotonic
-                c["t_replay_s"] = times[-1] + 1.0 / 30.0
+            if times and s.t_s < times[-1]:  # a recorded reset: time starts again; keep the timeline monotonic
+                t = times[-1] + 1.0 / 30.0
             else:
-                c["t_replay_s"] = c["t_s"]
-            frames.append(c)
-            times.append(c["t_replay_s"])
+                t = s.t_s
+            frames.append(s)
+            times.append(t)
 
     def run_to(tick: int):
         while eng.k < tick:
@@ -141,6 +123,7 @@ class ReplayViewer:
         guard.check_installed()  # the same Origin/Host check as the live UI (default rules)
         self.server = viser.ViserServer(host=host, port=port, label="riskspace replay", verbose=False)
         self.port = self.server.get_port()
+        page.register_title(self.port, "riskspace replay")
         self.url = f"http://{host}:{self.port}"
         self.robot = RobotModel()
         self._t0 = data.times[0]
@@ -151,13 +134,13 @@ class ReplayViewer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.history = History(maxlen=None)
-        for f in data.frames:  # rows for the plots, with the timeline's time
-            self.history.append({**f, "t_s": f["t_replay_s"]})
+        for f, t in zip(data.frames, data.times):  # rows for the plots, with the timeline's time
+            self.history.append(f, t)
         server, gui = self.server, self.server.gui
         setup_theme(server, "riskspace replay")
         with server.atomic():
             self.scene = SceneView(server, self.robot)
-            self.badge = gui.add_html(badge_html({}))
+            self.badge = gui.add_html(badge_html(None))
             self.clock = gui.add_html("")
             with gui.add_folder("Timeline"):
                 self.play = gui.add_button("play", icon=viser.Icon.PLAYER_PLAY)
@@ -166,7 +149,7 @@ class ReplayViewer:
                 self.steps = gui.add_button_group("step", ("◀ 1 s", "◀ frame", "frame ▶", "1 s ▶"))
             tabs = gui.add_tab_group()
             with tabs.add_tab("Status", viser.Icon.GAUGE):
-                self.status = gui.add_html(status_html({}))
+                self.status = gui.add_html(status_html(None))
             with tabs.add_tab("Run", viser.Icon.INFO_CIRCLE):
                 gui.add_html(self._info_html())
                 with gui.add_folder("View"):
@@ -256,10 +239,10 @@ class ReplayViewer:
         with self.server.atomic():
             self.scene.update(f)
             self.badge.content = badge_html(f, paused_word="paused in the recording")
-            self.status.content = status_html(f, show_drives=False)
+            self.status.content = status_html(f, show_drives=False, scene_tick=self.scene.tick)
             self.plots.update(self.history.window(t), t_now=t)
             self.clock.content = (f"<div style='font-size:.85em;color:#495057;padding:0 2px 4px'><b>{'playing' if self._playing else 'paused'}</b>"
-                                  f" · t = {f.get('t_s', 0.0):.2f} s (tick {f.get('tick', '?')}) · frame {i + 1}/{len(self.data.frames)}</div>")
+                                  f" · t = {f.t_s:.2f} s (tick {f.tick}) · frame {i + 1}/{len(self.data.frames)}</div>")
             self.slider.value = round(t - self._t0, 6)
         self._shown = i
 
@@ -295,6 +278,7 @@ class ReplayViewer:
         self._stop.set()
         self._thread.join(2.0)
         self.server.stop()
+        page.unregister_title(self.port)
 
 
 def replay_ui(path: Path, overrides: dict | None = None, port: int = 8080, host: str = "127.0.0.1") -> int:

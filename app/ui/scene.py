@@ -257,12 +257,19 @@ class Segments:
 
 
 class ArmView:
-    """The arm's visual meshes from the URDF (yourdfpy loads them, with their colours), one scene
-    frame per link posed from the UI's own pinocchio model at the snapshot's q.
+    """The arm's visual meshes from the URDF (yourdfpy loads them, with their colours), posed from
+    the UI's own pinocchio model at the snapshot's q.
 
-    (``viser.extras.ViserUrdf`` does the same through nested joint frames; its ``update_cfg``
-    costs ~2.5 ms a frame here — yourdfpy's scene graph plus a transform conversion per joint —
-    which an in-process control loop feels through the GIL. This costs ~0.5 ms.)"""
+    **One pose on screen.** Each mesh is a one-instance batched mesh whose pose is an instance
+    property, exactly like the capsules, the people and the risk lines — not a scene frame's
+    pose. viser's browser applies a frame's pose in the render loop the moment the message
+    arrives, but instance properties one React commit later: posing the meshes through frames
+    drew them a frame ahead of the capsules (tens of centimetres on a slow, software-rendered
+    page while the arm moves; tests/test_ui_sync.py). Through the same properties, the whole
+    update lands in one commit.
+
+    (``viser.extras.ViserUrdf`` poses nested joint frames; its ``update_cfg`` also costs ~2.5 ms
+    a frame here, which an in-process control loop feels through the GIL. This costs ~0.5 ms.)"""
 
     def __init__(self, server, robot, urdf_path: Path, root: str = "/robot"):
         import pinocchio as pin
@@ -274,26 +281,24 @@ class ArmView:
         urdf = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=True, load_meshes=True,
                                   filename_handler=lambda fname: str(Path(urdf_path).parent / fname))
         scene = server.scene
-        self.root = scene.add_frame(root, show_axes=False)
-        self._links = []  # (frame id, handle)
+        self.root = scene.add_frame(root, show_axes=False)  # never moves: the visibility toggle
+        self.meshes = []  # (pinocchio frame id, batched-mesh handle), one per URDF geometry
         graph = urdf.scene.graph
-        seen = {}
+        one = np.array([[1.0, 0.0, 0.0, 0.0]])
         for geom_name, mesh in urdf.scene.geometry.items():
             link = graph.transforms.parents[geom_name]
-            if link not in seen:
-                fid = robot.model.getFrameId(link)
-                if fid >= len(robot.model.frames):
-                    continue  # a link pinocchio does not know: skip it rather than draw it wrong
-                h = scene.add_frame(f"{root}/{link}", show_axes=False)
-                seen[link] = h
-                self._links.append((fid, h))
+            fid = robot.model.getFrameId(link)
+            if fid >= len(robot.model.frames):
+                continue  # a link pinocchio does not know: skip it rather than draw it wrong
             m = mesh.copy()
-            m.apply_transform(urdf.get_transform(geom_name, link))
-            rgb = _mesh_rgb(m)
+            m.apply_transform(urdf.get_transform(geom_name, link))  # into the link's frame
+            rgb = srgb_to_linear(_mesh_rgb(m))[None, :]
             # a plain (non-metallic) material in the URDF's colour: trimesh's glTF export makes
             # it metallic, which renders near black without an environment map
-            scene.add_mesh_simple(f"{root}/{link}/{_node(geom_name)}", m.vertices, m.faces, color=rgb,
-                                  cast_shadow=True, receive_shadow=False)
+            h = scene.add_batched_meshes_simple(f"{root}/{_node(geom_name)}", m.vertices.astype(np.float32),
+                                                m.faces.astype(np.uint32), batched_wxyzs=one, batched_positions=_PARK[None, :],
+                                                batched_colors=rgb, lod="off", cast_shadow=True, receive_shadow=False)
+            self.meshes.append((fid, h))
         self._last_q = None
 
     @property
@@ -305,16 +310,17 @@ class ArmView:
         self.root.visible = bool(v)
 
     def update(self, q: np.ndarray):
+        """Pose every mesh at q (nothing is sent when q did not change)."""
         if self._last_q is not None and np.array_equal(q, self._last_q):
             return
         self._last_q = q.copy()
         pin = self._pin
         pin.framesForwardKinematics(self.robot.model, self._data, q)
-        for fid, h in self._links:
+        for fid, h in self.meshes:
             M = self._data.oMf[fid]
             x, y, z, w = pin.Quaternion(M.rotation).coeffs()
-            h.wxyz = (float(w), float(x), float(y), float(z))
-            h.position = tuple(float(v) for v in M.translation)
+            h.batched_wxyzs = np.array([[w, x, y, z]], dtype=np.float32)
+            h.batched_positions = np.asarray(M.translation, dtype=np.float32)[None, :]
 
     def capsules_world(self, q: np.ndarray):
         """Capsule end points in the world at q, from the same pinocchio evaluation as the meshes."""
@@ -348,46 +354,46 @@ def _node(name: str) -> str:
 
 
 def pair_risks(active, labels, robot_index: dict, n_human: int, n_robot: int):
-    """From the snapshot's active pairs: the highest risk of every person capsule and robot
-    capsule (NaN = none active), the risk directions (witness point to witness point, with their
-    colours) and the highest-risk pair ``(r, x_robot, x_other, name)`` or None.
+    """From the snapshot's active pairs (:class:`app.runtime.contracts.ActivePair`): the highest
+    risk of every person capsule and robot capsule (NaN = none active), the risk directions
+    (witness point to witness point, with their colours) and the highest-risk pair
+    ``(r, x_robot, x_other, name)`` or None.
 
-    Each row is an :class:`app.runtime.contracts.ActivePair` in its wire form: ``robot_capsule``
-    (``link5#0``), ``other`` (a person's bone, matched against the snapshot's ``human.labels``, or
-    ``obstacle<j>``; another robot capsule for a self pair; ``upper_limit`` for a joint limit, which
-    has no witness points) and ``kind``. No label is parsed."""
+    ``robot_capsule`` names a robot capsule (``link5#0``); ``other`` a person's bone (matched
+    against the snapshot's ``human.labels``) or ``obstacle<j>``, another robot capsule for a self
+    pair, ``upper_limit`` for a joint limit (no witness points); ``kind`` says which. No label is
+    parsed but the ``obstacle<j>`` fallback for unlabelled obstacles."""
     label_index = {str(lb): i for i, lb in enumerate(labels)}
     risk_h = np.full(n_human, np.nan)
     risk_r = np.full(n_robot, np.nan)
     p0, p1, cols = [], [], []
     best = None
     for row in active:
-        r = row.get("r")
-        if r is None:
+        r = row.r
+        if r is None or not np.isfinite(r):
             continue
-        kind = row.get("kind", 0)
-        robot_name, other = row.get("robot_capsule"), row.get("other")
+        kind = row.kind
         if kind in (0, 1):
-            i = robot_index.get(robot_name)
+            i = robot_index.get(row.robot_capsule)
             if i is not None:
                 risk_r[i] = np.fmax(risk_r[i], r)
-            j = label_index.get(other)
+            j = label_index.get(row.other)
             if j is None:
-                m = _OBSTACLE_RE.match(other)
+                m = _OBSTACLE_RE.match(row.other)
                 j = int(m.group(1)) if m else None
             if j is not None and j < n_human and kind == 0:
                 risk_h[j] = np.fmax(risk_h[j], r)
             else:
-                i = robot_index.get(other)
+                i = robot_index.get(row.other)
                 if i is not None:
                     risk_r[i] = np.fmax(risk_r[i], r)
-        xr, xo = row.get("x_robot"), row.get("x_other")
+        xr, xo = row.x_robot_m, row.x_other_m
         if xr is not None and xo is not None:
             p0.append(xr)
             p1.append(xo)
-            cols.append(RISK_LINE_RGB if row.get("kind", 0) == 0 else SELF_LINE_RGB)
+            cols.append(RISK_LINE_RGB if kind == 0 else SELF_LINE_RGB)
             if best is None or r > best[0]:
-                best = (r, xr, xo, row.get("pair", ""))
+                best = (r, xr, xo, row.label)
     return risk_h, risk_r, p0, p1, cols, best
 
 
@@ -422,13 +428,15 @@ class SceneView:
         self.risk = Segments(scene, "/risk/directions", 64, RISK_LINE_RGB, thickness_px=5.0)
         self.target_trail = Segments(scene, "/task/target_path", self.TRAIL_POINTS - 1, TARGET_RGB, thickness_px=2.0)
         self.tool_trail = Segments(scene, "/task/tool_path", self.TRAIL_POINTS - 1, TOOL_RGB, thickness_px=2.0)
-        self.target = scene.add_icosphere("/task/target", radius=0.018, color=TARGET_RGB, position=tuple(_PARK))
-        self.tool = scene.add_icosphere("/task/tool", radius=0.012, color=TOOL_RGB, position=tuple(_PARK))
+        self.target = _Ball(scene, "/task/target", 0.018, TARGET_RGB)
+        self.tool = _Ball(scene, "/task/tool", 0.012, TOOL_RGB)
         self.risk_label = scene.add_label("/risk/label", "", position=tuple(_PARK), visible=False, anchor="bottom-left",
                                           font_screen_scale=0.9)
         self._trail_target: deque = deque(maxlen=self.TRAIL_POINTS)
         self._trail_tool: deque = deque(maxlen=self.TRAIL_POINTS)
-        self._last_t = None
+        self._last_tick = None
+        self.tick = None  # the tick of the snapshot the scene shows now
+        self.snapshot = None  # ... and that snapshot
 
     # ------------------------------------------------------------------ toggles
     def show_capsules(self, on: bool):
@@ -445,31 +453,32 @@ class SceneView:
         self.tool_trail.visible = on
 
     # ------------------------------------------------------------------ one frame
-    def update(self, snap: dict):
-        q = snap.get("q")
-        if q is None:
-            return
-        q = np.asarray(q, dtype=float)
-        t = snap.get("t_s")
-        if t is not None and self._last_t is not None and t < self._last_t:  # reset / scenario change
-            self._trail_target.clear()
-            self._trail_tool.clear()
-        self._last_t = t
+    def clear_trails(self):
+        self._trail_target.clear()
+        self._trail_tool.clear()
+        for seg in (self.target_trail, self.tool_trail):
+            seg.update(np.zeros((0, 3)), np.zeros((0, 3)))
+
+    def update(self, snap) -> bool:
+        """Draw one :class:`~app.runtime.contracts.Snapshot`: the meshes, the capsules, the people,
+        the risk lines, the label and the task, all from it (the caller wraps this in
+        ``server.atomic()``). Returns False (nothing drawn) for a snapshot without a pose."""
+        q = np.asarray(snap.q_rad, dtype=float)
+        if q.shape != (self.robot.n,):
+            return False
+        if self._last_tick is not None and snap.tick < self._last_tick:  # reset / scenario change
+            self.clear_trails()
+        self._last_tick = snap.tick
         self.arm.update(q)
         ra, rb = self.arm.capsules_world(q)
         rr = self.robot.capsules.radius_m
-        params = snap.get("params") or {}
-        dbar_c = float(params.get("dbar_C_m", 0.25))
+        dbar_c = float(snap.params.get("dbar_C_m", 0.25))
 
-        human = snap.get("human") or {}
-        ha = _arr(human.get("a"), (-1, 3))
-        hb = _arr(human.get("b"), (-1, 3))
-        hr = _arr(human.get("radius"), (-1,))
-        n_h = min(ha.shape[0], hb.shape[0], hr.shape[0])
-        ha, hb, hr = ha[:n_h], hb[:n_h], hr[:n_h]
+        human = snap.human
+        n_h = human.count
+        ha, hb, hr = human.a_m[:n_h], human.b_m[:n_h], human.radius_m[:n_h]
 
-        risk_h, risk_r, p0, p1, cols, best = pair_risks(snap.get("active") or (), human.get("labels") or (),
-                                                        self._caps_index, n_h, rr.shape[0])
+        risk_h, risk_r, p0, p1, cols, best = pair_risks(snap.active or (), human.labels, self._caps_index, n_h, rr.shape[0])
 
         self.robot_capsules.update(ra, rb, rr, risk_rgb(risk_r, ROBOT_CAPSULE_RGB))
         if self.buffer.visible:
@@ -488,14 +497,41 @@ class SceneView:
         else:
             self.risk_label.visible = False
 
-        tgt, tool = snap.get("target_m"), snap.get("tool_m")
-        if tgt is not None:
-            self.target.position = tuple(float(v) for v in tgt)
-            self._trail_target.append(np.asarray(tgt, dtype=float))
-        if tool is not None:
-            self.tool.position = tuple(float(v) for v in tool)
-            self._trail_tool.append(np.asarray(tool, dtype=float))
+        if snap.target_m is not None:
+            self.target.move(snap.target_m)
+            self._trail_target.append(np.asarray(snap.target_m, dtype=float))
+        if snap.tool_m is not None:
+            self.tool.move(snap.tool_m)
+            self._trail_tool.append(np.asarray(snap.tool_m, dtype=float))
         for trail, seg in ((self._trail_target, self.target_trail), (self._trail_tool, self.tool_trail)):
             if seg.visible and len(trail) >= 2:
                 pts = np.asarray(trail)
                 seg.update(pts[:-1], pts[1:])
+        self.tick = snap.tick
+        self.snapshot = snap
+        return True
+
+
+class _Ball:
+    """A sphere posed, like everything that moves, through an instance property (see ArmView)."""
+
+    def __init__(self, scene, name: str, radius_m: float, rgb):
+        import trimesh
+
+        m = trimesh.creation.icosphere(subdivisions=2, radius=radius_m)
+        self.handle = scene.add_batched_meshes_simple(name, m.vertices.astype(np.float32), m.faces.astype(np.uint32),
+                                                      batched_wxyzs=np.array([[1.0, 0.0, 0.0, 0.0]]),
+                                                      batched_positions=_PARK[None, :],
+                                                      batched_colors=srgb_to_linear(rgb)[None, :], lod="off",
+                                                      cast_shadow=False, receive_shadow=False)
+        self._last = None
+
+    def move(self, x_m):
+        x = tuple(float(v) for v in x_m)
+        if x != self._last:
+            self._last = x
+            self.handle.batched_positions = np.asarray(x, dtype=np.float32)[None, :]
+
+    @property
+    def position(self) -> tuple:
+        return tuple(float(v) for v in np.asarray(self.handle.batched_positions).reshape(-1, 3)[0])

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
             tries = 0
             while tries < args.tries and time.monotonic() < deadline:
                 snap = eng.snapshot()
-                if snap.get("region", "S_o") == "S_o" or len(snap.get("active") or ()) < 2:
+                if snap is None or snap.region == "S_o" or len(snap.active or ()) < 2:
                     time.sleep(0.05)
                     continue
                 tries += 1
