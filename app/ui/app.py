@@ -204,6 +204,7 @@ class UiServer:
         self.robot = RobotModel()
         self.history = History()
         self._last_snap = None
+        self.frame_lock = threading.Lock()  # held while a frame is drawn (readers of the view: tests)
         self._rate = _RateMeter()
         self.errors: list[str] = []  # frame errors (kept, not raised: the UI must not die)
         self.worker = CommandWorker(self._on_result)
@@ -468,7 +469,7 @@ class UiServer:
         slow = k % 3 == 0
         if not new and not slow:
             return
-        with self.server.atomic():
+        with self.frame_lock, self.server.atomic():
             if new:
                 self._draw(snap)
             if slow and self._last_snap is not None:
