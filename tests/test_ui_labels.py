@@ -7,23 +7,10 @@ from __future__ import annotations
 
 import pytest
 
-from tests.test_ui import ARGS, _wait
-from tests.test_ui_sync import _chromium, _page
+from tests.test_ui import _wait
+from tests.test_ui_sync import _page, browser  # noqa: F401 - the module's headless Chromium (a fixture)
 
 pytestmark = pytest.mark.realtime  # a browser, sockets and threads: run apart (.ci/run)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api", reason="browser tests need the playwright Python package")
-    exe = _chromium()
-    pw = sync_api.sync_playwright().start()
-    b = pw.chromium.launch(executable_path=exe, headless=True, args=ARGS)
-    try:
-        yield b
-    finally:
-        b.close()
-        pw.stop()
 
 
 def _engine(**kw):
