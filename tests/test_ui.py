@@ -18,7 +18,13 @@ import pytest
 
 from app.runtime.contracts import ActivePair, Snapshot
 from app.ui.plots import History
-from app.ui.scene import capsule_instances, pair_risks, quat_z_to, risk_rgb, srgb_to_linear
+from app.ui.scene import (
+    capsule_instances,
+    pair_risks,
+    quat_z_to,
+    risk_rgb,
+    srgb_to_linear,
+)
 from app.ui.status import badge_html, status_html
 
 pytestmark = pytest.mark.realtime  # real sockets, threads, ptys or a browser: run apart (.ci/run)

@@ -8,16 +8,21 @@ from __future__ import annotations
 import pytest
 
 from tests.test_ui import _wait
-from tests.test_ui_sync import _page, browser  # noqa: F401 - the module's headless Chromium (a fixture)
+from tests.test_ui_sync import _page, headless_chromium
 
 pytestmark = pytest.mark.realtime  # a browser, sockets and threads: run apart (.ci/run)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with headless_chromium() as b:
+        yield b
 
 
 def _engine(**kw):
     from app.runtime.engine import Engine, EngineConfig
 
-    cfg = dict(rate_hz=500, realtime=False, scenario="exp2", source="sim:exp2")
-    cfg.update(kw)
+    cfg = {"rate_hz": 500, "realtime": False, "scenario": "exp2", "source": "sim:exp2", **kw}
     return Engine(EngineConfig(**cfg))
 
 

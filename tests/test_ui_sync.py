@@ -18,6 +18,7 @@ lag test, which needs the real loop.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
 import time
@@ -37,8 +38,9 @@ def _chromium():
     return CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
 
 
-@pytest.fixture(scope="module")
-def browser():
+@contextlib.contextmanager
+def headless_chromium():
+    """Debian's Chromium through Playwright (software WebGL), or a skip where either is missing."""
     sync_api = pytest.importorskip("playwright.sync_api", reason="browser tests need the playwright Python package")
     exe = _chromium()
     pw = sync_api.sync_playwright().start()
@@ -48,6 +50,12 @@ def browser():
     finally:
         b.close()
         pw.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with headless_chromium() as b:
+        yield b
 
 
 def _page(browser, port: int):
@@ -168,14 +176,14 @@ def test_mesh_and_capsule_poses_are_one_on_every_frame(headless_ui):
     for _ in range(8):
         eng.run_ticks(60)  # 0.12 s of the reach: the arm moves between frames
         tick = eng.snapshot().tick
-        assert _wait(lambda: ui.scene.tick == tick, 10.0), (ui.scene.tick, tick)
+        assert _wait(lambda tick=tick: ui.scene.tick == tick, 10.0), (ui.scene.tick, tick)
         got = check_one_pose(ui)
         assert got["capsules"] == len(ui.robot.capsules.names)  # every capsule sits on a mesh's link
         lines += got["lines"]
         pairs += got["pairs"]
         q_seen.append(ui.scene.snapshot.q_rad)
         # the browser shows the Status of that same tick
-        assert _wait(lambda: _scene_tick_in_page(page) == tick, 10.0), (_scene_tick_in_page(page), tick)
+        assert _wait(lambda tick=tick: _scene_tick_in_page(page) == tick, 10.0), (_scene_tick_in_page(page), tick)
     assert np.max(np.abs(np.diff(q_seen, axis=0))) > 1e-3, "the arm did not move"
     assert pairs > 0 and lines > 0, "exp2 never came close: nothing to check the risk lines on"
     assert not ui.errors, ui.errors[0]

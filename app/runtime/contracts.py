@@ -30,7 +30,7 @@ class ActivePair:
         return f"{self.robot_capsule}~{self.other}" if self.kind < 2 else f"{self.robot_capsule}:{self.other}"
 
     @staticmethod
-    def from_json(d: dict) -> "ActivePair":
+    def from_json(d: dict) -> ActivePair:
         xr, xo = d.get("x_robot"), d.get("x_other")
         return ActivePair(str(d.get("robot_capsule", "")), str(d.get("other", "")), int(d.get("kind", 0)),
                           float(d["r"]) if d.get("r") is not None else float("nan"),
@@ -85,7 +85,7 @@ class SkeletonStatus:
                 "bodies": list(self.bodies), "frames": self.frames, "rejected": self.rejected}
 
     @staticmethod
-    def from_json(d: dict | None) -> "SkeletonStatus":
+    def from_json(d: dict | None) -> SkeletonStatus:
         d = d or {}
         bodies = d.get("bodies", 0)
         return SkeletonStatus(str(d.get("source", "?")), str(d.get("state") or ("stale" if d.get("stale") else "tracking")),
@@ -108,7 +108,7 @@ class HumanCapsules:
         return int(min(self.a_m.shape[0], self.b_m.shape[0], self.radius_m.shape[0]))
 
     @staticmethod
-    def of(obstacles) -> "HumanCapsules":
+    def of(obstacles) -> HumanCapsules:
         return HumanCapsules(np.asarray(obstacles.a_m, float).reshape(-1, 3), np.asarray(obstacles.b_m, float).reshape(-1, 3),
                              np.asarray(obstacles.radius_m, float).reshape(-1), tuple(obstacles.labels))
 
@@ -116,7 +116,7 @@ class HumanCapsules:
         return {"a": self.a_m.tolist(), "b": self.b_m.tolist(), "radius": self.radius_m.tolist(), "labels": list(self.labels)}
 
     @staticmethod
-    def from_json(d: dict | None) -> "HumanCapsules":
+    def from_json(d: dict | None) -> HumanCapsules:
         d = d or {}
 
         def arr(x, shape):
@@ -205,7 +205,7 @@ class Snapshot:
         return self._json
 
     @staticmethod
-    def from_json(d: dict) -> "Snapshot":
+    def from_json(d: dict) -> Snapshot:
         active = d.get("active")
         return Snapshot(
             tick=int(d.get("tick", 0) or 0), t_s=float(d.get("t_s", 0.0) or 0.0),
@@ -224,7 +224,7 @@ class Snapshot:
             active=None if active is None else tuple(ActivePair.from_json(a) for a in active),
             tool_m=_vec(d.get("tool_m")), target_m=_vec(d.get("target_m")), tracking_error_m=d.get("tracking_error_m"))
 
-    def replace(self, **changes) -> "Snapshot":
+    def replace(self, **changes) -> Snapshot:
         """A copy with some fields changed (the wire form is recomputed)."""
         return replace(self, **changes)
 

@@ -105,8 +105,8 @@ class EngineProcess:
         self._cmd, child_cmd = ctx.Pipe()
         self._snap_in, child_snap = ctx.Pipe(duplex=False)
         self._frames = ctx.Queue(maxsize=2000)
-        from app.runtime.state_buffer import RobotStateBuffer
         from app.robot.model import RobotModel
+        from app.runtime.state_buffer import RobotStateBuffer
 
         self.robot = RobotModel()
         self._state_buf = ctx.RawArray("d", RobotStateBuffer.size(self.robot.n))

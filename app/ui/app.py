@@ -36,9 +36,10 @@ from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.ui import guard, page
 from app.ui.drives import DriveMonitor, DrivePanel, drives_armed
+from app.ui.gate import Gate
 from app.ui.plots import History, PlotsView
 from app.ui.scene import SceneView
-from app.ui.status import badge_html, status_html
+from app.ui.status import badge_html, run_line_html, starting_html, status_html
 from app.ui.tuning import CommandWorker, Job, TuningPanel
 
 FRAME_HZ = 30.0
@@ -73,59 +74,6 @@ def setup_theme(server: viser.ViserServer, title: str = "riskspace"):
     gui.main_panel.set_width(410)
 
 
-class Gate:
-    """Who may do what, decided on the server per browser (viser client id).
-
-    A token always exists (``serve`` prints it). Arming the drives always needs the browser to be
-    unlocked with it — on loopback too, where the confirmation offers the token to a same-origin
-    loopback browser so local use stays one click. With ``lock_changes`` (bound beyond loopback)
-    every change needs an unlocked browser; :func:`app.ui.guard.install_message_filter` drops the
-    changes of the others before viser stores or broadcasts them. STOP stays open to everyone."""
-
-    def __init__(self, token: str, lock_changes: bool):
-        if not token:
-            raise ValueError("the UI gate needs a token")
-        self.token = token
-        self.lock_changes = bool(lock_changes)
-        self._ok: set[int] = set()
-        self._lock = threading.Lock()
-
-    @property
-    def active(self) -> bool:  # changes need the token
-        return self.lock_changes
-
-    def may_change(self, client_id) -> bool:
-        if not self.lock_changes:
-            return True
-        with self._lock:
-            return client_id in self._ok
-
-    def may_arm(self, client_id) -> bool:
-        with self._lock:
-            return client_id in self._ok
-
-    def allowed(self, event) -> bool:
-        if event.client_id is None:  # a write made from Python, not a browser
-            return True
-        return self.may_change(event.client_id)
-
-    def check(self, typed: str) -> bool:
-        import hmac
-
-        return hmac.compare_digest(str(typed).strip().encode(), self.token.encode())
-
-    def unlock(self, client_id: int, typed: str) -> bool:
-        if self.check(typed):
-            with self._lock:
-                self._ok.add(client_id)
-            return True
-        return False
-
-    def forget(self, client_id: int):
-        with self._lock:
-            self._ok.discard(client_id)
-
-
 class UiServer:
     """The live UI around one engine (an in-process Engine or an EngineProcess)."""
 
@@ -142,7 +90,7 @@ class UiServer:
     @classmethod
     def starting(cls, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
                  lock_changes: bool | None = None, allow_origins=(), allow_hosts=(), clock=time.monotonic,
-                 what: str = STARTING_WORDS) -> "UiServer":
+                 what: str = STARTING_WORDS) -> UiServer:
         """The page up before the engine is: it says "starting…" (``what``, and the seconds since)
         while the control kernels compile on a first run; :meth:`attach` then fills it in, on the
         same port and websocket (the open page needs no reload)."""
@@ -503,7 +451,7 @@ class UiServer:
         self._rate.add(snap.tick, snap.t_s)
         armed = self.drives is not None and bool((self.monitor.status or {}).get("armed"))
         self.badge.content = badge_html(snap)
-        self.runline.content = _runline(snap, armed)
+        self.runline.content = run_line_html(snap, armed)
         self.status.content = status_html(snap, self._rate.rate_hz(), self.monitor.status, self.drives is not None,
                                           scene_tick=self.scene.tick)
 
@@ -567,25 +515,3 @@ def _msg_html(ok, text: str) -> str:
 def _field(snap, name: str):
     """A field of a snapshot that may not exist yet (None before the first)."""
     return None if snap is None else getattr(snap, name)
-
-
-def starting_html(what: str, elapsed_s: float) -> str:
-    """The badge while the engine starts (before the first snapshot)."""
-    return (f"<div style='background:#868e96;color:#fff;border-radius:8px;padding:8px 10px;margin:2px 0 6px 0'>"
-            f"<div style='font-weight:700;font-size:1.05em;letter-spacing:.3px'>STARTING… {elapsed_s:.0f} s</div>"
-            f"<div style='font-size:.85em;line-height:1.25em'>{html.escape(what)}</div></div>")
-
-
-def _runline(snap, armed: bool) -> str:
-    if snap is None:
-        return ""
-    state = "running" if snap.running else "paused"
-    parts = [f"<b>{state}</b>", f"t = {snap.t_s:.1f} s", f"controller {html.escape(str(snap.controller))}",
-             "<span style='color:#c92a2a;font-weight:700'>DRIVES ARMED</span>" if armed else "simulated arm"]
-    if snap.skeleton.state == "stale":  # a live source gone quiet; never a simulated person, never before a first frame
-        parts.append("<span style='background:#c92a2a;color:#fff;padding:0 5px;border-radius:3px;font-weight:700'>SKELETON STALE</span>")
-    elif snap.skeleton.state == "waiting":
-        parts.append("<span style='color:#868e96'>waiting for the first frame</span>")
-    if snap.recording.get("active"):
-        parts.append("<span style='color:#c92a2a'>● REC</span>")
-    return "<div style='font-size:.85em;color:#495057;padding:0 2px 4px'>" + " · ".join(p for p in parts if p) + "</div>"

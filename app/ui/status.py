@@ -235,3 +235,26 @@ def status_html(snap, measured_rate_hz=None, drive_status=None, drives_configure
     if snap is None:
         return "<div style='color:#868e96'>waiting for the engine…</div>"
     return (risk_html(snap) + system_html(snap, measured_rate_hz, drive_status, drives_configured, show_drives, scene_tick))
+
+
+def starting_html(what: str, elapsed_s: float) -> str:
+    """The badge while the engine starts (before the first snapshot)."""
+    return (f"<div style='background:#868e96;color:#fff;border-radius:8px;padding:8px 10px;margin:2px 0 6px 0'>"
+            f"<div style='font-weight:700;font-size:1.05em;letter-spacing:.3px'>STARTING… {elapsed_s:.0f} s</div>"
+            f"<div style='font-size:.85em;line-height:1.25em'>{_e(what)}</div></div>")
+
+
+def run_line_html(snap, armed: bool) -> str:
+    """The line under STOP: running or paused, t, the controller, the arm, tracking, recording."""
+    if snap is None:
+        return ""
+    state = "running" if snap.running else "paused"
+    parts = [f"<b>{state}</b>", f"t = {snap.t_s:.1f} s", f"controller {_e(str(snap.controller))}",
+             "<span style='color:#c92a2a;font-weight:700'>DRIVES ARMED</span>" if armed else "simulated arm"]
+    if snap.skeleton.state == "stale":  # a live source gone quiet; never a simulated person, never before a first frame
+        parts.append("<span style='background:#c92a2a;color:#fff;padding:0 5px;border-radius:3px;font-weight:700'>SKELETON STALE</span>")
+    elif snap.skeleton.state == "waiting":
+        parts.append("<span style='color:#868e96'>waiting for the first frame</span>")
+    if snap.recording.get("active"):
+        parts.append("<span style='color:#c92a2a'>● REC</span>")
+    return "<div style='font-size:.85em;color:#495057;padding:0 2px 4px'>" + " · ".join(p for p in parts if p) + "</div>"
