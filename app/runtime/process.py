@@ -27,7 +27,7 @@ from app.runtime.contracts import SkeletonStatus, Snapshot
 from app.runtime.rt import demote_current_thread, promote_process
 from app.skeleton.format import RejectCounter, merge_reject_json
 
-_SNAPSHOT_PERIOD_S = 1.0 / 30.0
+_SNAPSHOT_POLL_S = 0.008
 
 
 def _child_main(config, params, cmd, snap_out, frames, state_buf):
@@ -71,7 +71,9 @@ def _child_main(config, params, cmd, snap_out, frames, state_buf):
                 except (OSError, ValueError):
                     return
                 last = s
-            time.sleep(_SNAPSHOT_PERIOD_S)
+            # a new one is looked for every few ms (an identity check: no work for the loop), so
+            # a snapshot leaves within ~_SNAPSHOT_POLL_S of being published, not a period later
+            time.sleep(_SNAPSHOT_POLL_S)
 
     threads = [threading.Thread(target=f, daemon=True) for f in (pump_frames, pump_snapshots)]
     for t in threads:

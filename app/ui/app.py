@@ -4,9 +4,10 @@ Threads (none of them is the control loop, and none holds anything the loop wait
 
 * viser's server thread (websocket, asyncio) and its callback pool: GUI callbacks only queue
   work on the command worker (or, for STOP, call ``drives.estop()`` directly);
-* ``ui-frames`` (this module): ~30 Hz, reads ``engine.snapshot()`` (an immutable dict the loop
-  swaps in) and, inside one ``server.atomic()`` per frame, updates the scene; every third frame
-  (~10 Hz) the badge, the status, the plots and the parameter controls (from ``engine.params``);
+* ``ui-frames`` (this module): looks for a new ``engine.snapshot()`` (an immutable
+  :class:`~app.runtime.contracts.Snapshot` the loop swaps in) every few ms and draws it at once,
+  inside one ``server.atomic()``: the scene, the badge, the run line and the Status panel, all
+  from that one snapshot; every 0.1 s the plots and the parameter controls (``engine.params``);
 * ``ui-commands`` (:class:`~app.ui.tuning.CommandWorker`): applies parameter changes through
   ``engine.set_params`` and runs start/pause/reset/step, scenario and recording commands;
 * ``ui-drives`` (:class:`~app.ui.drives.DriveMonitor`): ``drives.status()`` at 2 Hz.
@@ -42,7 +43,10 @@ from app.ui.scene import SceneView
 from app.ui.status import badge_html, run_line_html, starting_html, status_html
 from app.ui.tuning import CommandWorker, Job, TuningPanel
 
-FRAME_HZ = 30.0
+MAX_DRAW_HZ = 60.0  # at most this many scene updates a second (the loop publishes ~30 snapshots a second)
+POLL_S = 0.008  # how often the frame thread looks for a new snapshot
+SLOW_S = 0.1  # plots, control values, run tab
+DRIVES_S = 0.5
 STARTING_WORDS = "compiling the control kernels (first run only, about 20 s); this page fills in by itself"
 MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two frames
 STATIC_DIR = Path(__file__).with_name("static")
@@ -391,32 +395,34 @@ class UiServer:
 
     # ------------------------------------------------------------------ frames
     def _run(self):
-        period = 1.0 / FRAME_HZ
-        next_t = time.perf_counter()
-        k = 0
+        """Look for a new snapshot every :data:`POLL_S` and draw it at once (the view trails the
+        loop by the snapshot period plus this, not by a frame clock of its own); the plots, the
+        controls' values and the run tab every :data:`SLOW_S`, the drives every :data:`DRIVES_S`."""
+        last_slow = last_drives = -1e9
         while not self._stop.is_set():
+            now = time.monotonic()
+            slow, drives = now - last_slow >= SLOW_S, now - last_drives >= DRIVES_S
             try:
-                self._frame(k)
+                drew = self._frame(slow, drives)
             except Exception:  # noqa: BLE001 - keep drawing; remember what went wrong
+                drew = False
                 err = traceback.format_exc()
                 if len(self.errors) < 20:
                     self.errors.append(err)
                     print(f"riskspace ui: frame error\n{err}", file=sys.stderr)
-            k += 1
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay <= 0:
-                next_t = time.perf_counter()
+            last_slow = now if slow else last_slow
+            last_drives = now if drives else last_drives
             # never straight back into server.atomic(): viser sends the broadcast only while no
             # atomic block is open, and a loop that is behind would otherwise starve every page
-            self._stop.wait(max(delay, MIN_GAP_S))
+            wait = max(1.0 / MAX_DRAW_HZ - (time.monotonic() - now), MIN_GAP_S) if drew else POLL_S
+            self._stop.wait(wait)
 
-    def _frame(self, k: int):
+    def _frame(self, slow: bool, drives: bool) -> bool:
+        """One pass: draw a new snapshot if there is one (True), and the slow parts when due."""
         snap = self.engine.snapshot()
         new = snap is not None and snap is not self._last_snap
-        slow = k % 3 == 0
-        if not new and not slow:
-            return
+        if not new and not slow and not drives:
+            return False
         with self.frame_lock, self.server.atomic():
             if new:
                 self._draw(snap)
@@ -431,8 +437,9 @@ class UiServer:
                             continue
                         guard.show_read_only(self.server, client, True, self._open_to_all)
                         self._read_only_sends[cid] = (client, left - 1)
-            if k % 15 == 0:
+            if drives:
                 self.drive_panel.poll()
+        return new
 
     def _draw(self, snap):
         """One snapshot, one view: the scene (meshes, capsules, people, risk lines, label), the
