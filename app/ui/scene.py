@@ -3,7 +3,10 @@
 Every node is created once in :class:`SceneView.__init__`; :meth:`SceneView.update` only assigns
 properties of existing nodes (batched: all capsules of a kind are one instanced mesh, all risk
 directions one line-segment set), so a frame is a handful of small array messages. The caller
-wraps a frame in ``server.atomic()``.
+wraps a frame in ``server.atomic()``. Everything that moves — the arm's meshes, its capsules, the
+people, the risk lines, the tool and target — is posed through instance or point properties,
+never through a node's own pose, so the browser applies one update in one commit (see
+:class:`ArmView`); :attr:`SceneView.tick` is the tick of the snapshot on screen.
 
 viser 1.1.1 has no capsule primitive, and a capsule of radius r and length L is not a scaled copy
 of a unit capsule. Each capsule set is therefore two instanced meshes: an open unit cylinder
@@ -340,13 +343,6 @@ def _mesh_rgb(mesh) -> tuple[int, int, int]:
         return int(c[0]), int(c[1]), int(c[2])
     except (AttributeError, IndexError, TypeError, ValueError):
         return (200, 140, 60)
-
-
-def _arr(x, shape) -> np.ndarray:
-    if x is None:
-        return np.zeros((0, 3) if len(shape) == 2 else (0,))
-    a = np.asarray(x, dtype=float)
-    return a.reshape(shape) if a.size else np.zeros((0, 3) if len(shape) == 2 else (0,))
 
 
 def _node(name: str) -> str:
