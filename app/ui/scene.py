@@ -3,12 +3,12 @@
 Every node is created once in :class:`SceneView.__init__`; :meth:`SceneView.update` only assigns
 properties of existing nodes (batched: all capsules of a kind are one instanced mesh, all risk
 directions one line-segment set), so a frame is a handful of small array messages. The caller
-wraps a frame in ``server.atomic()``.
+wraps a frame in ``server.atomic()``. Everything that moves — the arm's meshes, its capsules, the
+people, the risk lines, the tool and target — is posed through instance or point properties,
+never through a node's own pose, so the browser applies one update in one commit (see
+:class:`ArmView`); :attr:`SceneView.tick` is the tick of the snapshot on screen.
 
-viser 1.1.1 has no capsule primitive, and a capsule of radius r and length L is not a scaled copy
-of a unit capsule. Each capsule set is therefore two instanced meshes: an open unit cylinder
-scaled (r, r, L) and a unit hemisphere scaled r at each end (oriented outwards), which meet at the
-equator without overlapping (so semi-transparent capsules shade evenly).
+The primitives (capsule sets, segment sets, balls) are in :mod:`app.ui.primitives`.
 
 Colours: a person's capsule is grey until one of its pairs is active, then yellow -> red with
 its highest risk r_i (5); the robot's capsules are tinted the same way. The risk directions (the
@@ -23,6 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
+from app.ui.primitives import (
+    PARK,
+    Ball,
+    CapsuleSet,
+    Segments,
+    capsule_instances,
+    quat_z_to,
+    srgb_to_linear,
+)
+
+__all__ = ["ArmView", "SceneView", "capsule_instances", "pair_risks", "quat_z_to", "risk_rgb", "srgb_to_linear"]
+
 # colours [RGB 0-255]
 PERSON_RGB = (150, 162, 185)
 ROBOT_CAPSULE_RGB = (120, 170, 230)
@@ -31,17 +43,8 @@ RISK_LINE_RGB = (90, 190, 255)  # the paper's light blue (Fig. 8)
 SELF_LINE_RGB = (190, 140, 255)
 TARGET_RGB = (40, 170, 80)
 TOOL_RGB = (235, 120, 30)
-_PARK = np.array([0.0, 0.0, 0.3])  # unused instances and segments collapse here (inside the pedestal)
 
 _OBSTACLE_RE = re.compile(r"^obstacle(\d+)$")
-
-
-def srgb_to_linear(rgb) -> np.ndarray:
-    """Per-instance and per-vertex colours reach three.js as *linear* values (``Color.setRGB``),
-    so a colour picked in sRGB would show washed out: convert it first."""
-    c = np.asarray(rgb, dtype=float) / 255.0
-    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    return np.clip(np.round(lin * 255.0), 0, 255).astype(np.uint8)
 
 
 def risk_rgb(r: np.ndarray, base=PERSON_RGB) -> np.ndarray:
@@ -56,213 +59,20 @@ def risk_rgb(r: np.ndarray, base=PERSON_RGB) -> np.ndarray:
     return np.clip(out, 0, 255).astype(np.uint8)  # sRGB; the sets convert
 
 
-def quat_z_to(u: np.ndarray) -> np.ndarray:
-    """(N, 3) unit vectors -> (N, 4) wxyz quaternions rotating +z onto them (shortest arc)."""
-    u = np.asarray(u, dtype=float)
-    w = 1.0 + u[:, 2]
-    q = np.stack([w, -u[:, 1], u[:, 0], np.zeros(u.shape[0])], axis=1)
-    flip = w < 1e-9  # u = -z: half turn about x
-    q[flip] = (0.0, 1.0, 0.0, 0.0)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def capsule_instances(a: np.ndarray, b: np.ndarray, r: np.ndarray):
-    """Instance transforms of capsules (a_i, b_i, r_i): the cylinder (positions, wxyzs, (N, 3)
-    scales) and the 2N end caps (positions, wxyzs, (2N, 3) scales)."""
-    a = np.asarray(a, dtype=float).reshape(-1, 3)
-    b = np.asarray(b, dtype=float).reshape(-1, 3)
-    r = np.asarray(r, dtype=float).reshape(-1)
-    d = b - a
-    L = np.linalg.norm(d, axis=1)
-    u = np.where(L[:, None] > 1e-9, d / np.maximum(L, 1e-12)[:, None], np.array([0.0, 0.0, 1.0]))
-    q = quat_z_to(u)
-    q_flip = quat_z_to(-u)
-    cyl = ((a + b) / 2.0, q, np.stack([r, r, L], axis=1))
-    caps = (np.vstack([b, a]), np.vstack([q, q_flip]), np.repeat(np.concatenate([r, r])[:, None], 3, axis=1))
-    return cyl, caps
-
-
-def unit_cylinder(segments: int = 24):
-    """Open cylinder, radius 1, z in [-0.5, 0.5], outward faces."""
-    th = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
-    ring = np.stack([np.cos(th), np.sin(th)], axis=1)
-    v = np.vstack([np.column_stack([ring, np.full(segments, -0.5)]), np.column_stack([ring, np.full(segments, 0.5)])])
-    f = []
-    for k in range(segments):
-        k1 = (k + 1) % segments
-        f.append((k, k1, segments + k1))
-        f.append((k, segments + k1, segments + k))
-    return v.astype(np.float32), np.array(f, dtype=np.uint32)
-
-
-def unit_hemisphere(segments: int = 24, rings: int = 8):
-    """Hemisphere z >= 0, radius 1, outward faces; its equator matches :func:`unit_cylinder`."""
-    th = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
-    verts = []
-    for j in range(rings):  # j = 0 is the equator
-        phi = (np.pi / 2) * j / rings
-        verts.append(np.column_stack([np.cos(th) * np.cos(phi), np.sin(th) * np.cos(phi), np.full(segments, np.sin(phi))]))
-    verts.append(np.array([[0.0, 0.0, 1.0]]))
-    v = np.vstack(verts)
-    pole = v.shape[0] - 1
-    f = []
-    for j in range(rings - 1):
-        for k in range(segments):
-            k1 = (k + 1) % segments
-            a, b = j * segments + k, j * segments + k1
-            c, d = (j + 1) * segments + k1, (j + 1) * segments + k
-            f.append((a, b, c))
-            f.append((a, c, d))
-    top = (rings - 1) * segments
-    for k in range(segments):
-        f.append((top + k, top + (k + 1) % segments, pole))
-    return v.astype(np.float32), np.array(f, dtype=np.uint32)
-
-
-class CapsuleSet:
-    """Up to ``capacity`` capsules as two instanced meshes; grows (re-creates) when needed."""
-
-    def __init__(self, scene, name: str, capacity: int, rgb, opacity: float | None, visible: bool = True):
-        self._scene = scene
-        self.name = name
-        self._rgb = srgb_to_linear(rgb)
-        self._opacity = opacity
-        self._visible = visible
-        self.capacity = 0
-        self._cyl = self._caps = None
-        self._key = self._rgb_key = None
-        self._create(capacity)
-
-    def _create(self, capacity: int):
-        for h in (self._cyl, self._caps):
-            if h is not None:
-                h.remove()
-        self.capacity = capacity
-        cv, cf = unit_cylinder()
-        hv, hf = unit_hemisphere()
-        park = np.tile(_PARK, (capacity, 1))
-        ident = np.tile([1.0, 0.0, 0.0, 0.0], (capacity, 1))
-        zero = np.zeros((capacity, 3))
-        common = dict(opacity=self._opacity, cast_shadow=False, receive_shadow=False, lod="off", visible=self._visible)
-        self._cyl = self._scene.add_batched_meshes_simple(
-            f"{self.name}/cylinders", cv, cf, batched_wxyzs=ident, batched_positions=park, batched_scales=zero,
-            batched_colors=np.tile(np.asarray(self._rgb, np.uint8), (capacity, 1)), **common)
-        self._caps = self._scene.add_batched_meshes_simple(
-            f"{self.name}/caps", hv, hf, batched_wxyzs=np.vstack([ident, ident]), batched_positions=np.vstack([park, park]),
-            batched_scales=np.vstack([zero, zero]), batched_colors=np.tile(np.asarray(self._rgb, np.uint8), (2 * capacity, 1)),
-            **common)
-
-    @property
-    def visible(self) -> bool:
-        return self._visible
-
-    @visible.setter
-    def visible(self, v: bool):
-        self._visible = bool(v)
-        self._cyl.visible = self._visible
-        self._caps.visible = self._visible
-
-    def update(self, a, b, r, rgb: np.ndarray | None = None):
-        a = np.asarray(a, dtype=float).reshape(-1, 3)
-        b = np.asarray(b, dtype=float).reshape(-1, 3)
-        r = np.asarray(r, dtype=float).reshape(-1)
-        n = a.shape[0]
-        key = (a.tobytes(), b.tobytes(), r.tobytes())
-        if n > self.capacity:
-            self._create(max(n, 2 * self.capacity))
-            self._key = self._rgb_key = None
-        if rgb is not None:
-            rgb = np.asarray(rgb, np.uint8)
-            if rgb.tobytes() != self._rgb_key:
-                self._rgb_key = rgb.tobytes()
-                col = np.tile(np.asarray(self._rgb, np.uint8), (self.capacity, 1))
-                col[:n] = srgb_to_linear(rgb)
-                self._cyl.batched_colors = col
-                self._caps.batched_colors = np.vstack([col, col])
-        if key == self._key:
-            return  # nothing moved (paused): send nothing
-        self._key = key
-        C = self.capacity
-        (cp, cq, cs), (hp, hq, hs) = capsule_instances(a, b, r)
-        pos = np.tile(_PARK, (C, 1))
-        quat = np.tile([1.0, 0.0, 0.0, 0.0], (C, 1))
-        scl = np.zeros((C, 3))
-        pos[:n], quat[:n], scl[:n] = cp, cq, cs
-        hpos = np.tile(_PARK, (2 * C, 1))
-        hquat = np.tile([1.0, 0.0, 0.0, 0.0], (2 * C, 1))
-        hscl = np.zeros((2 * C, 3))
-        hpos[:n], hquat[:n], hscl[:n] = hp[:n], hq[:n], hs[:n]  # b ends
-        hpos[C : C + n], hquat[C : C + n], hscl[C : C + n] = hp[n:], hq[n:], hs[n:]  # a ends
-        self._cyl.batched_positions = pos.astype(np.float32)
-        self._cyl.batched_wxyzs = quat.astype(np.float32)
-        self._cyl.batched_scales = scl.astype(np.float32)
-        self._caps.batched_positions = hpos.astype(np.float32)
-        self._caps.batched_wxyzs = hquat.astype(np.float32)
-        self._caps.batched_scales = hscl.astype(np.float32)
-
-
-class Segments:
-    """Up to ``capacity`` line segments in one node; unused segments collapse to a point."""
-
-    def __init__(self, scene, name: str, capacity: int, rgb, thickness_px: float, visible: bool = True):
-        self._scene = scene
-        self.name = name
-        self._rgb = srgb_to_linear(rgb)
-        self._thickness = thickness_px
-        self._visible = visible
-        self.capacity = 0
-        self._h = None
-        self._key = self._rgb_key = None
-        self._create(capacity)
-
-    def _create(self, capacity: int):
-        if self._h is not None:
-            self._h.remove()
-        self.capacity = capacity
-        self._h = self._scene.add_line_segments(
-            self.name, np.tile(_PARK, (capacity, 2, 1)).astype(np.float32),
-            np.tile(self._rgb, (capacity, 2, 1)), thickness=self._thickness, thickness_units="screen", visible=self._visible)
-
-    @property
-    def visible(self) -> bool:
-        return self._visible
-
-    @visible.setter
-    def visible(self, v: bool):
-        self._visible = bool(v)
-        self._h.visible = self._visible
-
-    def update(self, p0: np.ndarray, p1: np.ndarray, rgb: np.ndarray | None = None):
-        p0 = np.asarray(p0, dtype=float).reshape(-1, 3)
-        p1 = np.asarray(p1, dtype=float).reshape(-1, 3)
-        n = p0.shape[0]
-        if n > self.capacity:
-            self._create(max(n, 2 * self.capacity))
-            self._key = self._rgb_key = None
-        C = self.capacity
-        key = p0.tobytes() + p1.tobytes()
-        if key != self._key:
-            self._key = key
-            pts = np.tile(_PARK, (C, 2, 1))
-            pts[:n, 0], pts[:n, 1] = p0, p1
-            self._h.points = pts.astype(np.float32)
-        if rgb is not None:
-            rgb = np.asarray(rgb, np.uint8)
-            if rgb.tobytes() != self._rgb_key:
-                self._rgb_key = rgb.tobytes()
-                col = np.tile(self._rgb, (C, 2, 1))
-                lin = srgb_to_linear(rgb)
-                col[:n] = lin.reshape(n, -1, 3) if lin.ndim > 1 else lin
-                self._h.colors = col.astype(np.uint8)  # must be reassigned as a uint8 array (viser 1.1.1)
-
-
 class ArmView:
-    """The arm's visual meshes from the URDF (yourdfpy loads them, with their colours), one scene
-    frame per link posed from the UI's own pinocchio model at the snapshot's q.
+    """The arm's visual meshes from the URDF (yourdfpy loads them, with their colours), posed from
+    the UI's own pinocchio model at the snapshot's q.
 
-    (``viser.extras.ViserUrdf`` does the same through nested joint frames; its ``update_cfg``
-    costs ~2.5 ms a frame here — yourdfpy's scene graph plus a transform conversion per joint —
-    which an in-process control loop feels through the GIL. This costs ~0.5 ms.)"""
+    **One pose on screen.** Each mesh is a one-instance batched mesh whose pose is an instance
+    property, exactly like the capsules, the people and the risk lines — not a scene frame's
+    pose. viser's browser applies a frame's pose in the render loop the moment the message
+    arrives, but instance properties one React commit later: posing the meshes through frames
+    drew them a frame ahead of the capsules (tens of centimetres on a slow, software-rendered
+    page while the arm moves; tests/test_ui_sync.py). Through the same properties, the whole
+    update lands in one commit.
+
+    (``viser.extras.ViserUrdf`` poses nested joint frames; its ``update_cfg`` also costs ~2.5 ms
+    a frame here, which an in-process control loop feels through the GIL. This costs ~0.5 ms.)"""
 
     def __init__(self, server, robot, urdf_path: Path, root: str = "/robot"):
         import pinocchio as pin
@@ -274,26 +84,24 @@ class ArmView:
         urdf = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=True, load_meshes=True,
                                   filename_handler=lambda fname: str(Path(urdf_path).parent / fname))
         scene = server.scene
-        self.root = scene.add_frame(root, show_axes=False)
-        self._links = []  # (frame id, handle)
+        self.root = scene.add_frame(root, show_axes=False)  # never moves: the visibility toggle
+        self.meshes = []  # (pinocchio frame id, batched-mesh handle), one per URDF geometry
         graph = urdf.scene.graph
-        seen = {}
+        one = np.array([[1.0, 0.0, 0.0, 0.0]])
         for geom_name, mesh in urdf.scene.geometry.items():
             link = graph.transforms.parents[geom_name]
-            if link not in seen:
-                fid = robot.model.getFrameId(link)
-                if fid >= len(robot.model.frames):
-                    continue  # a link pinocchio does not know: skip it rather than draw it wrong
-                h = scene.add_frame(f"{root}/{link}", show_axes=False)
-                seen[link] = h
-                self._links.append((fid, h))
+            fid = robot.model.getFrameId(link)
+            if fid >= len(robot.model.frames):
+                continue  # a link pinocchio does not know: skip it rather than draw it wrong
             m = mesh.copy()
-            m.apply_transform(urdf.get_transform(geom_name, link))
-            rgb = _mesh_rgb(m)
+            m.apply_transform(urdf.get_transform(geom_name, link))  # into the link's frame
+            rgb = srgb_to_linear(_mesh_rgb(m))[None, :]
             # a plain (non-metallic) material in the URDF's colour: trimesh's glTF export makes
             # it metallic, which renders near black without an environment map
-            scene.add_mesh_simple(f"{root}/{link}/{_node(geom_name)}", m.vertices, m.faces, color=rgb,
-                                  cast_shadow=True, receive_shadow=False)
+            h = scene.add_batched_meshes_simple(f"{root}/{_node(geom_name)}", m.vertices.astype(np.float32),
+                                                m.faces.astype(np.uint32), batched_wxyzs=one, batched_positions=PARK[None, :],
+                                                batched_colors=rgb, lod="off", cast_shadow=True, receive_shadow=False)
+            self.meshes.append((fid, h))
         self._last_q = None
 
     @property
@@ -305,16 +113,17 @@ class ArmView:
         self.root.visible = bool(v)
 
     def update(self, q: np.ndarray):
+        """Pose every mesh at q (nothing is sent when q did not change)."""
         if self._last_q is not None and np.array_equal(q, self._last_q):
             return
         self._last_q = q.copy()
         pin = self._pin
         pin.framesForwardKinematics(self.robot.model, self._data, q)
-        for fid, h in self._links:
+        for fid, h in self.meshes:
             M = self._data.oMf[fid]
             x, y, z, w = pin.Quaternion(M.rotation).coeffs()
-            h.wxyz = (float(w), float(x), float(y), float(z))
-            h.position = tuple(float(v) for v in M.translation)
+            h.batched_wxyzs = np.array([[w, x, y, z]], dtype=np.float32)
+            h.batched_positions = np.asarray(M.translation, dtype=np.float32)[None, :]
 
     def capsules_world(self, q: np.ndarray):
         """Capsule end points in the world at q, from the same pinocchio evaluation as the meshes."""
@@ -336,58 +145,51 @@ def _mesh_rgb(mesh) -> tuple[int, int, int]:
         return (200, 140, 60)
 
 
-def _arr(x, shape) -> np.ndarray:
-    if x is None:
-        return np.zeros((0, 3) if len(shape) == 2 else (0,))
-    a = np.asarray(x, dtype=float)
-    return a.reshape(shape) if a.size else np.zeros((0, 3) if len(shape) == 2 else (0,))
-
-
 def _node(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
 def pair_risks(active, labels, robot_index: dict, n_human: int, n_robot: int):
-    """From the snapshot's active pairs: the highest risk of every person capsule and robot
-    capsule (NaN = none active), the risk directions (witness point to witness point, with their
-    colours) and the highest-risk pair ``(r, x_robot, x_other, name)`` or None.
+    """From the snapshot's active pairs (:class:`app.runtime.contracts.ActivePair`): the highest
+    risk of every person capsule and robot capsule (NaN = none active), the risk directions
+    (witness point to witness point, with their colours) and the highest-risk pair
+    ``(r, x_robot, x_other, name)`` or None.
 
-    Each row is an :class:`app.runtime.contracts.ActivePair` in its wire form: ``robot_capsule``
-    (``link5#0``), ``other`` (a person's bone, matched against the snapshot's ``human.labels``, or
-    ``obstacle<j>``; another robot capsule for a self pair; ``upper_limit`` for a joint limit, which
-    has no witness points) and ``kind``. No label is parsed."""
+    ``robot_capsule`` names a robot capsule (``link5#0``); ``other`` a person's bone (matched
+    against the snapshot's ``human.labels``) or ``obstacle<j>``, another robot capsule for a self
+    pair, ``upper_limit`` for a joint limit (no witness points); ``kind`` says which. No label is
+    parsed but the ``obstacle<j>`` fallback for unlabelled obstacles."""
     label_index = {str(lb): i for i, lb in enumerate(labels)}
     risk_h = np.full(n_human, np.nan)
     risk_r = np.full(n_robot, np.nan)
     p0, p1, cols = [], [], []
     best = None
     for row in active:
-        r = row.get("r")
-        if r is None:
+        r = row.r
+        if r is None or not np.isfinite(r):
             continue
-        kind = row.get("kind", 0)
-        robot_name, other = row.get("robot_capsule"), row.get("other")
+        kind = row.kind
         if kind in (0, 1):
-            i = robot_index.get(robot_name)
+            i = robot_index.get(row.robot_capsule)
             if i is not None:
                 risk_r[i] = np.fmax(risk_r[i], r)
-            j = label_index.get(other)
+            j = label_index.get(row.other)
             if j is None:
-                m = _OBSTACLE_RE.match(other)
+                m = _OBSTACLE_RE.match(row.other)
                 j = int(m.group(1)) if m else None
             if j is not None and j < n_human and kind == 0:
                 risk_h[j] = np.fmax(risk_h[j], r)
             else:
-                i = robot_index.get(other)
+                i = robot_index.get(row.other)
                 if i is not None:
                     risk_r[i] = np.fmax(risk_r[i], r)
-        xr, xo = row.get("x_robot"), row.get("x_other")
+        xr, xo = row.x_robot_m, row.x_other_m
         if xr is not None and xo is not None:
             p0.append(xr)
             p1.append(xo)
-            cols.append(RISK_LINE_RGB if row.get("kind", 0) == 0 else SELF_LINE_RGB)
+            cols.append(RISK_LINE_RGB if kind == 0 else SELF_LINE_RGB)
             if best is None or r > best[0]:
-                best = (r, xr, xo, row.get("pair", ""))
+                best = (r, xr, xo, row.label)
     return risk_h, risk_r, p0, p1, cols, best
 
 
@@ -422,13 +224,15 @@ class SceneView:
         self.risk = Segments(scene, "/risk/directions", 64, RISK_LINE_RGB, thickness_px=5.0)
         self.target_trail = Segments(scene, "/task/target_path", self.TRAIL_POINTS - 1, TARGET_RGB, thickness_px=2.0)
         self.tool_trail = Segments(scene, "/task/tool_path", self.TRAIL_POINTS - 1, TOOL_RGB, thickness_px=2.0)
-        self.target = scene.add_icosphere("/task/target", radius=0.018, color=TARGET_RGB, position=tuple(_PARK))
-        self.tool = scene.add_icosphere("/task/tool", radius=0.012, color=TOOL_RGB, position=tuple(_PARK))
-        self.risk_label = scene.add_label("/risk/label", "", position=tuple(_PARK), visible=False, anchor="bottom-left",
+        self.target = Ball(scene, "/task/target", 0.018, TARGET_RGB)
+        self.tool = Ball(scene, "/task/tool", 0.012, TOOL_RGB)
+        self.risk_label = scene.add_label("/risk/label", "", position=tuple(PARK), visible=False, anchor="bottom-left",
                                           font_screen_scale=0.9)
         self._trail_target: deque = deque(maxlen=self.TRAIL_POINTS)
         self._trail_tool: deque = deque(maxlen=self.TRAIL_POINTS)
-        self._last_t = None
+        self._last_tick = None
+        self.tick = None  # the tick of the snapshot the scene shows now
+        self.snapshot = None  # ... and that snapshot
 
     # ------------------------------------------------------------------ toggles
     def show_capsules(self, on: bool):
@@ -445,31 +249,32 @@ class SceneView:
         self.tool_trail.visible = on
 
     # ------------------------------------------------------------------ one frame
-    def update(self, snap: dict):
-        q = snap.get("q")
-        if q is None:
-            return
-        q = np.asarray(q, dtype=float)
-        t = snap.get("t_s")
-        if t is not None and self._last_t is not None and t < self._last_t:  # reset / scenario change
-            self._trail_target.clear()
-            self._trail_tool.clear()
-        self._last_t = t
+    def clear_trails(self):
+        self._trail_target.clear()
+        self._trail_tool.clear()
+        for seg in (self.target_trail, self.tool_trail):
+            seg.update(np.zeros((0, 3)), np.zeros((0, 3)))
+
+    def update(self, snap) -> bool:
+        """Draw one :class:`~app.runtime.contracts.Snapshot`: the meshes, the capsules, the people,
+        the risk lines, the label and the task, all from it (the caller wraps this in
+        ``server.atomic()``). Returns False (nothing drawn) for a snapshot without a pose."""
+        q = np.asarray(snap.q_rad, dtype=float)
+        if q.shape != (self.robot.n,):
+            return False
+        if self._last_tick is not None and snap.tick < self._last_tick:  # reset / scenario change
+            self.clear_trails()
+        self._last_tick = snap.tick
         self.arm.update(q)
         ra, rb = self.arm.capsules_world(q)
         rr = self.robot.capsules.radius_m
-        params = snap.get("params") or {}
-        dbar_c = float(params.get("dbar_C_m", 0.25))
+        dbar_c = float(snap.params.get("dbar_C_m", 0.25))
 
-        human = snap.get("human") or {}
-        ha = _arr(human.get("a"), (-1, 3))
-        hb = _arr(human.get("b"), (-1, 3))
-        hr = _arr(human.get("radius"), (-1,))
-        n_h = min(ha.shape[0], hb.shape[0], hr.shape[0])
-        ha, hb, hr = ha[:n_h], hb[:n_h], hr[:n_h]
+        human = snap.human
+        n_h = human.count
+        ha, hb, hr = human.a_m[:n_h], human.b_m[:n_h], human.radius_m[:n_h]
 
-        risk_h, risk_r, p0, p1, cols, best = pair_risks(snap.get("active") or (), human.get("labels") or (),
-                                                        self._caps_index, n_h, rr.shape[0])
+        risk_h, risk_r, p0, p1, cols, best = pair_risks(snap.active or (), human.labels, self._caps_index, n_h, rr.shape[0])
 
         self.robot_capsules.update(ra, rb, rr, risk_rgb(risk_r, ROBOT_CAPSULE_RGB))
         if self.buffer.visible:
@@ -488,14 +293,16 @@ class SceneView:
         else:
             self.risk_label.visible = False
 
-        tgt, tool = snap.get("target_m"), snap.get("tool_m")
-        if tgt is not None:
-            self.target.position = tuple(float(v) for v in tgt)
-            self._trail_target.append(np.asarray(tgt, dtype=float))
-        if tool is not None:
-            self.tool.position = tuple(float(v) for v in tool)
-            self._trail_tool.append(np.asarray(tool, dtype=float))
+        if snap.target_m is not None:
+            self.target.move(snap.target_m)
+            self._trail_target.append(np.asarray(snap.target_m, dtype=float))
+        if snap.tool_m is not None:
+            self.tool.move(snap.tool_m)
+            self._trail_tool.append(np.asarray(snap.tool_m, dtype=float))
         for trail, seg in ((self._trail_target, self.target_trail), (self._trail_tool, self.tool_trail)):
             if seg.visible and len(trail) >= 2:
                 pts = np.asarray(trail)
                 seg.update(pts[:-1], pts[1:])
+        self.tick = snap.tick
+        self.snapshot = snap
+        return True
