@@ -12,11 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.data import DESCRIPTION_DIR  # the top-level folder, installed as app/robot_description
 from app.errors import ConfigError
 
-import robot_description as _rd
-
-DESCRIPTION_DIR = Path(_rd.__file__).resolve().parent  # a data package, so installs carry it
 DH_FILE = DESCRIPTION_DIR / "ntu_arm.dh.toml"
 
 

@@ -1,1 +1,0 @@
-"""The NTU arm description (data): DH table, generated URDF/SRDF/capsules, meshes."""
