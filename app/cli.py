@@ -1,13 +1,106 @@
-"""The ``riskspace`` command line (same as ``python -m app``)."""
+"""The ``riskspace`` command line (same as ``python -m app``).
+
+One function per command (``_cmd_NAME(args) -> exit code``), all run by :func:`run_command`: a
+user's mistake (a missing or wrong file, a busy port, a bad value) is one line on stderr,
+``riskspace CMD: what is wrong``, and exit code 2; never a traceback (``RISKSPACE_DEBUG=1``
+shows it). Usage errors are one line too (:class:`app.cli_args.OneLineParser`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
+from app.cli_args import OneLineParser, host_entry, port_number, positive_float, positive_int
 from app.errors import RiskspaceError
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """What a user's input can raise: our own errors, an unreadable recording, the OS's file
+    and socket errors."""
+    from app.runtime.recording import RecordingError
+
+    return RiskspaceError, RecordingError, OSError
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())  # one line, whatever the message
+
+
+def run_command(name: str, fn, *args) -> int:
+    """``fn(*args)``'s exit code; a user error -> ``riskspace NAME: message`` on stderr, 2."""
+    try:
+        return fn(*args)
+    except KeyboardInterrupt:
+        print(f"riskspace {name}: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        if os.environ.get("RISKSPACE_DEBUG"):
+            raise
+        print(f"riskspace {name}: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _check_file_source(spec: str) -> None:
+    """``file:PATH``: a file whose first lines hold a skel/1 frame (a wrong file is refused
+    here, not played as silence)."""
+    if not spec.startswith("file:"):
+        return
+    from app.errors import ParamError
+    from app.skeleton.ndjson import NdjsonReader
+
+    path = Path(spec[5:])
+    if not path.is_file():
+        raise ParamError("source", f"{path}: no such file (expected an NDJSON file of skel/1 frames)")
+    errors: list[str] = []
+
+    class _Enough(Exception):
+        pass
+
+    def bad(_reason, msg):
+        errors.append(msg)
+        if len(errors) >= 100:  # a hundred bad lines and no frame: the wrong file
+            raise _Enough
+
+    with open(path, "rb") as f:
+        try:
+            for _ in NdjsonReader(f, path.name, bad):
+                return
+        except _Enough:
+            pass
+    why = errors[0] if errors else "no frame in it"
+    raise ParamError("source", f"{path}: not an NDJSON file of skel/1 frames ({why})")
+
+
+def _check_out_file(path, flag: str) -> None:
+    """An output file's folder must exist and the path must not be a folder."""
+    if not path:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise RiskspaceError(f"{flag} {p}: is a folder, expected a file name")
+    if not p.parent.is_dir():
+        raise RiskspaceError(f"{flag} {p}: folder {p.parent} does not exist")
+
+
+def _check_out_dir(path, flag: str) -> None:
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise RiskspaceError(f"{flag} {p}: is a file, expected a folder")
+
+
+def _warm_kernels() -> None:
+    """First run: compile the kernels with a notice and progress (silent once cached)."""
+    from app.runtime.first_start import ensure_kernels
+
+    ensure_kernels()
 
 
 def _cmd_reproduce(args) -> int:
@@ -16,6 +109,8 @@ def _cmd_reproduce(args) -> int:
     if args.which not in (*SIMS, "all"):
         print(f"riskspace reproduce: unknown simulation {args.which!r}; choose one of {', '.join((*SIMS, 'all'))}", file=sys.stderr)
         return 2
+    _check_out_dir(args.out, "--out")
+    _warm_kernels()
     results = reproduce(args.which, Path(args.out))
     for name, m in results.items():
         claims = m.get("claims", {})
@@ -27,6 +122,7 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    _warm_kernels()
     if args.loop or args.find_max_rate:
         return _cmd_bench_loop(args)
     from app.bench import format_report, run_bench
@@ -100,59 +196,66 @@ def _attach_source(engine, spec: str):
     return src
 
 
+def _check_serve_ports(args) -> None:
+    """Before anything starts: the API and UI ports must be free (0: any free one)."""
+    from app.ports import PortInUse, check_free
+
+    if not args.no_ui and args.ui_port == args.api_port != 0:
+        raise PortInUse(f"--ui-port and --api-port are both {args.ui_port}")
+    check_free(args.host, args.api_port, "API", "--api-port")
+    if not args.no_ui:
+        check_free(args.host, args.ui_port, "UI", "--ui-port")
+
+
 def _cmd_serve(args) -> int:
-    import os
+    import contextlib
     import secrets
     import signal
     import threading
 
     from app.api.server import ApiServer, create_app, is_loopback
 
+    _check_serve_ports(args)
+    _check_file_source(args.source)
+    _check_out_dir(args.recordings, "--recordings")
+    _warm_kernels()
     sys.setswitchinterval(2e-4)  # the drive streamer's thread gets the GIL back within 0.2 ms
-    engine = _engine_from_args(args, realtime=True, process=True)
-    beyond = not is_loopback(args.host)
-    token = os.environ.get("RISKSPACE_TOKEN") or secrets.token_urlsafe(18)  # arming always needs it
-    if beyond:
-        print(f"bound to {args.host} beyond loopback: every change (API and UI) and arming the drives need the token")
-    else:
-        print("arming the drives needs the token (the UI offers it to a browser on this computer)")
-    print(f"  RISKSPACE_TOKEN={token}")
-    drives = None
-    if args.drives:
-        from app.drives.streamer import DriveStreamer
+    with contextlib.ExitStack() as running:  # stopped in reverse order, also when starting fails
+        engine = _engine_from_args(args, realtime=True, process=True)
+        running.callback(engine.stop)
+        beyond = not is_loopback(args.host)
+        token = os.environ.get("RISKSPACE_TOKEN") or secrets.token_urlsafe(18)  # arming always needs it
+        if beyond:
+            print(f"bound to {args.host} beyond loopback: every change (API and UI) and arming the drives need the token")
+        else:
+            print("arming the drives needs the token (the UI offers it to a browser on this computer)")
+        print(f"  RISKSPACE_TOKEN={token}")
+        drives = None
+        if args.drives:
+            from app.drives.streamer import DriveStreamer
 
-        try:
             drives = DriveStreamer.from_file(Path(args.drives), engine)
-        except RiskspaceError:
-            engine.stop()
-            raise
-    src = _attach_source(engine, args.source)
-    allow = {"allow_origins": tuple(args.allow_origin or ()), "allow_hosts": tuple(args.allow_host or ())}
-    api = ApiServer(create_app(engine, Path(args.recordings), token if beyond else None, drives, arm_token=token,
-                               host=args.host, **allow), args.host, args.api_port).start()
-    print(f"riskspace {args.source}: API {api.url}/api/state  (OpenAPI {api.url}/docs)")
-    ui = None
-    if not args.no_ui:
-        from app.ui.app import UiServer
+            running.callback(drives.shutdown, "process exiting")
+        src = _attach_source(engine, args.source)
+        if src is not None:
+            running.callback(src.stop)
+        allow = {"allow_origins": tuple(args.allow_origin or ()), "allow_hosts": tuple(args.allow_host or ())}
+        api = ApiServer(create_app(engine, Path(args.recordings), token if beyond else None, drives, arm_token=token,
+                                   host=args.host, **allow), args.host, args.api_port).start()
+        running.callback(api.stop)
+        print(f"riskspace {args.source}: API {api.url}/api/state  (OpenAPI {api.url}/docs)", flush=True)
+        if not args.no_ui:
+            from app.ui.app import UiServer
 
-        ui = UiServer(engine, host=args.host, port=args.ui_port, token=token, drives=drives, api_url=api.url,
-                      lock_changes=beyond, **allow)
-        print(f"UI http://{args.host}:{ui.port}")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
+            ui = UiServer(engine, host=args.host, port=args.ui_port, token=token, drives=drives, api_url=api.url,
+                          lock_changes=beyond, **allow)
+            running.callback(ui.stop)
+            print(f"UI {ui.url}", flush=True)
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
         while not stop.wait(0.5):
             pass
-    finally:
-        if drives is not None:
-            drives.shutdown("process exiting")
-        if ui is not None:
-            ui.stop()
-        api.stop()
-        if src is not None:
-            src.stop()
-        engine.stop()
     return 0
 
 
@@ -166,6 +269,10 @@ def _cmd_record(args) -> int:
     out = Path(args.out)
     if out.suffix != ".mcap":
         out = out.with_suffix(".mcap")
+    _check_out_file(out, "--out")
+    _check_out_file(args.report, "--report")
+    _check_file_source(args.source)
+    _warm_kernels()
     live = args.source.startswith(("udp:", "osc:"))
     realtime = live or args.realtime
     engine = _engine_from_args(args, realtime=realtime)
@@ -197,22 +304,41 @@ def _cmd_record(args) -> int:
 
 
 def _cmd_replay(args) -> int:
+    """Bit for bit by default; with --set the what-if: both runs side by side (--report: both)."""
     from app.runtime import params as P
-    from app.runtime.replay import replay
+    from app.runtime.replay import format_what_if, replay, what_if
+
+    from app.runtime.recording import read_recording
 
     overrides = P.parse_assignments(args.set or [])
+    run = Path(args.run)
+    if not run.is_file():
+        raise RiskspaceError(f"{run}: no such recording (expected RUN.mcap from riskspace record or the UI)")
+    _check_out_file(args.report, "--report")
+    rec = read_recording(run)  # a wrong file is refused before anything compiles
     if args.ui:
+        from app.ports import check_free
+
+        check_free("127.0.0.1", args.ui_port, "UI", "--ui-port")
+        _warm_kernels()
         from app.ui.replay import replay_ui
 
-        return replay_ui(Path(args.run), overrides, port=args.ui_port)
-    res = replay(Path(args.run), overrides, progress=not args.quiet)
-    _write_report(res.report, args.report)
+        return replay_ui(run, overrides, port=args.ui_port)
+    _warm_kernels()
     if overrides:
-        print(f"replayed with {overrides}: what-if report above ({res.states_compared} recorded samples differ by up to {res.max_state_diff_rad:.3g} rad)")
-    else:
-        verdict = "identical bit for bit" if res.identical else f"DIFFERS by up to {res.max_state_diff_rad:.3g} rad"
-        print(f"replayed {res.states_compared} recorded state samples: {verdict}{' (recording was cut short)' if res.truncated else ''}")
-    return 0 if (res.identical or overrides) else 1
+        w = what_if(run, overrides, progress=not args.quiet, rec=rec)
+        print(format_what_if(w))
+        if args.report:
+            Path(args.report).write_text(json.dumps(w.to_json(), indent=2) + "\n")
+        verdict = "identical bit for bit" if w.original.identical else f"DIFFERS by up to {w.original.max_state_diff_rad:.3g} rad"
+        print(f"what-if {overrides} against the recorded parameters (* = changed; the original replay is {verdict})"
+              f"{'; both written to ' + args.report if args.report else ''}")
+        return 0
+    res = replay(run, overrides, progress=not args.quiet, rec=rec)
+    _write_report(res.report, args.report)
+    verdict = "identical bit for bit" if res.identical else f"DIFFERS by up to {res.max_state_diff_rad:.3g} rad"
+    print(f"replayed {res.states_compared} recorded state samples: {verdict}{' (recording was cut short)' if res.truncated else ''}")
+    return 0 if res.identical else 1
 
 
 def _cmd_evaluate(args) -> int:
@@ -225,6 +351,7 @@ def _cmd_evaluate(args) -> int:
     if args.export_motions:
         from app.sim.motions import export_motions
 
+        _check_out_dir(args.export_motions, "--export-motions")
         paths = export_motions(args.export_motions, select_motions(args.motions, args.only))
         print(f"wrote {len(paths)} motions to {args.export_motions} (edit them, then --motions {args.export_motions})")
         if not args.out:
@@ -232,8 +359,10 @@ def _cmd_evaluate(args) -> int:
     if not args.out:
         print("riskspace evaluate: --out DIR is required (or --export-motions DIR alone)", file=sys.stderr)
         return 2
+    _check_out_dir(args.out, "--out")
     overrides = P.parse_assignments(args.set or [])
     motions = select_motions(args.motions, args.only, args.duration)
+    _warm_kernels()
     t0 = time.perf_counter()
     camera = None
     if args.camera:
@@ -262,16 +391,16 @@ def _add_engine_args(p, default_source="sim:exp2"):
     p.add_argument("--task", choices=("triangle", "hold"), help="original controller: Exp. 1 triangle or hold the home pose")
     p.add_argument("--controller", choices=("vic", "tj", "vl"), help="vic (the paper), tj (34) or vl (35)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="any parameter of GET /api/params, repeatable")
-    p.add_argument("--rate", type=float, default=1000.0, help="control loop rate [Hz] (default %(default)s; the paper: 20000)")
+    p.add_argument("--rate", type=positive_float, default=1000.0, help="control loop rate [Hz] (default %(default)s; the paper: 20000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated person's sensor noise")
     p.add_argument("--noise", type=float, default=0.0, metavar="M", help="sim: Gaussian sensor noise per joint [m] (Kinect: ~0.01)")
     p.add_argument("--latency", type=float, default=0.0, metavar="S", help="sim: sensor latency [s] (Kinect: ~0.05-0.1)")
     p.add_argument("--camera", help="TOML with the camera->robot 4x4 (riskspace calibrate writes it)")
-    p.add_argument("--stale-after", type=float, default=0.2, help="seconds without a frame before the arm stops (default %(default)s)")
+    p.add_argument("--stale-after", type=positive_float, default=0.2, help="seconds without a frame before the arm stops (default %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="riskspace",
         description="Risk-space virtual impedance control for safe human-robot interaction (Lo, Cheng, Huang).",
     )
@@ -281,18 +410,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--drives", help="drives TOML: stream to FAULHABER MCDC drives once armed (UI toggle or POST /api/drives)")
     sp.add_argument("--no-ui", action="store_true", help="API only")
     sp.add_argument("--host", default="127.0.0.1", help="bind address (default %(default)s; beyond loopback every change needs the token, arming always does)")
-    sp.add_argument("--ui-port", type=int, default=8080, help="UI port (default %(default)s)")
-    sp.add_argument("--api-port", type=int, default=8000, help="API port (default %(default)s)")
+    sp.add_argument("--ui-port", type=port_number, default=8080, help="UI port (default %(default)s; 0: a free one, printed; a busy port is an error)")
+    sp.add_argument("--api-port", type=port_number, default=8000, help="API port (default %(default)s; 0: a free one, printed; a busy port is an error)")
     sp.add_argument("--recordings", default="recordings", help="folder of recordings made from the UI/API (default %(default)s)")
     sp.add_argument("--allow-origin", action="append", metavar="URL",
                     help="a browser Origin allowed besides the server's own (e.g. https://ops.example behind a proxy); repeatable")
-    sp.add_argument("--allow-host", action="append", metavar="NAME[:PORT]",
+    sp.add_argument("--allow-host", action="append", metavar="NAME[:PORT]", type=host_entry,
                     help="a Host header allowed besides localhost, 127.0.0.1, [::1] and the bound address; repeatable")
     sp.set_defaults(fn=_cmd_serve)
 
     rc = sub.add_parser("record", help="run headless and record everything needed to re-run the session (MCAP)")
     _add_engine_args(rc)
-    rc.add_argument("--duration", type=float, required=True, help="seconds of robot time to record")
+    rc.add_argument("--duration", type=positive_float, required=True, help="seconds of robot time to record")
     rc.add_argument("--out", required=True, help="the recording, RUN.mcap")
     rc.add_argument("--report", help="also write the report JSON here")
     rc.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -300,12 +429,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pace the run by the wall clock (default: ticks are the clock and the run goes as fast as the CPU allows)")
     rc.set_defaults(fn=_cmd_record)
 
-    rr = sub.add_parser("replay", help="re-run the controller on a recording (bit for bit), or answer what-if with --set")
+    rr = sub.add_parser("replay", help="re-run the controller on a recording (bit for bit), or answer what-if with --set (both side by side)")
     rr.add_argument("run", help="RUN.mcap")
-    rr.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a parameter for the whole replay")
-    rr.add_argument("--report", help="also write the report JSON here")
+    rr.add_argument("--set", action="append", metavar="NAME=VALUE",
+                    help="override a parameter for the whole replay: prints the original and the what-if report side by side")
+    rr.add_argument("--report", help="also write the report JSON here (with --set: {original, what_if, difference})")
     rr.add_argument("--ui", action="store_true", help="show the replay in the browser with a timeline")
-    rr.add_argument("--ui-port", type=int, default=8080, help="UI port for --ui (default %(default)s)")
+    rr.add_argument("--ui-port", type=port_number, default=8080, help="UI port for --ui (default %(default)s; 0: a free one, printed)")
     rr.add_argument("--quiet", action="store_true", help="no progress bar")
     rr.set_defaults(fn=_cmd_replay)
 
@@ -318,12 +448,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(fn=_cmd_reproduce)
     bp = sub.add_parser("bench", help="controller tick timing on the standard scene (median, p99, ticks/s)")
     bp.add_argument("--json", action="store_true", help="print the results as JSON")
-    bp.add_argument("--ticks", type=int, default=20000, help="ticks timed on the fast path (default 20000)")
+    bp.add_argument("--ticks", type=positive_int, default=20000, help="ticks timed on the fast path (default 20000)")
     bp.add_argument("--fast-only", action="store_true", help="skip the numpy and coal reference paths")
     bp.add_argument("--loop", action="store_true",
                     help="time the live loop as serve runs it (own process, API up, 3 clients polling /api/state at 30 Hz)")
-    bp.add_argument("--seconds", type=float, default=20.0, help="--loop: seconds measured (default %(default)s)")
-    bp.add_argument("--rate", type=float, default=1000.0, help="--loop: control loop rate [Hz] (default %(default)s)")
+    bp.add_argument("--seconds", type=positive_float, default=20.0, help="--loop: seconds measured (default %(default)s)")
+    bp.add_argument("--rate", type=positive_float, default=1000.0, help="--loop: control loop rate [Hz] (default %(default)s)")
     bp.add_argument("--ui", action="store_true", help="--loop: also the viser UI with a headless Chromium on the page")
     bp.add_argument("--find-max-rate", action="store_true",
                     help="--loop at 1k, 2k, 5k, 10k, 20k Hz (--seconds each): the highest rate with overruns <= 1 %%")
@@ -333,10 +463,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--controllers", metavar="LIST", help="comma-separated, e.g. vic,tj,vl (default: every controller)")
     ev.add_argument("--task", choices=("triangle", "hold"), default="triangle", help="original controller (default %(default)s)")
     ev.add_argument("--set", action="append", metavar="NAME=VALUE", help="any parameter of GET /api/params, repeatable")
-    ev.add_argument("--jobs", type=int, default=1, help="motions run in N parallel processes (same results; default 1)")
-    ev.add_argument("--rate", type=float, default=1000.0, help="control loop rate [Hz] (default %(default)s)")
+    ev.add_argument("--jobs", type=positive_int, default=1, help="motions run in N parallel processes (same results; default 1)")
+    ev.add_argument("--rate", type=positive_float, default=1000.0, help="control loop rate [Hz] (default %(default)s)")
     ev.add_argument("--only", metavar="NAMES", help="comma-separated motion names (default: all)")
-    ev.add_argument("--duration", type=float, metavar="S", help="cut every motion to its first S seconds")
+    ev.add_argument("--duration", type=positive_float, metavar="S", help="cut every motion to its first S seconds")
     ev.add_argument("--export-motions", metavar="DIR", help="write the motions as NDJSON files into DIR (then exit unless --out)")
     ev.add_argument("--out", metavar="DIR", help="output folder (created if missing)")
     ev.add_argument("--camera", help="TOML with the camera->robot 4x4, for motions recorded in the camera frame")
@@ -345,19 +475,24 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _cmd_calibrate(argv: list[str]) -> int:
+    from app.skeleton.calibration import calibrate_main
+
+    return calibrate_main(argv)
+
+
+def _cmd_drives_emulator(argv: list[str]) -> int:
+    from app.drives.emulator import emulator_main
+
+    return emulator_main(argv)
+
+
+OWN_PARSERS = {"calibrate": _cmd_calibrate, "drives-emulator": _cmd_drives_emulator}  # argparse REMAINDER drops leading options
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["calibrate"]:  # its own parser (argparse REMAINDER drops leading options)
-        from app.skeleton.calibration import calibrate_main
-
-        return calibrate_main(argv[1:])
-    if argv[:1] == ["drives-emulator"]:
-        from app.drives.emulator import emulator_main
-
-        return emulator_main(argv[1:])
+    if argv[:1] and argv[0] in OWN_PARSERS:
+        return run_command(argv[0], OWN_PARSERS[argv[0]], argv[1:])
     args = build_parser().parse_args(argv)
-    try:
-        return args.fn(args)
-    except RiskspaceError as exc:
-        print(f"riskspace {args.cmd}: {exc}", file=sys.stderr)
-        return 2
+    return run_command(args.cmd, args.fn, args)

@@ -4,7 +4,8 @@ The recorded inputs — skeleton frames, parameter changes, resets and scenario 
 at the ticks they were applied live, in file order, so with the same parameters the replay gives
 the recorded trajectory bit for bit (every ``/state`` sample is compared). ``overrides`` (``--set
 name=value``) replace the recorded initial value and every recorded change of those parameters:
-"what if k_r had been 200 all along".
+"what if k_r had been 200 all along". :func:`what_if` runs both (the recorded parameters and the
+overrides) and sets their reports side by side, field by field with the difference.
 """
 
 from __future__ import annotations
@@ -84,12 +85,14 @@ def apply_event(eng: Engine, topic: str, m: dict, overrides: dict) -> None:
         # start / pause / step change the pace, not the trajectory
 
 
-def replay(path, overrides: dict | None = None, progress: bool = False) -> ReplayResult:
-    rec = read_recording(path)
+def replay(path, overrides: dict | None = None, progress: bool = False, rec: RecordingData | None = None,
+           desc: str = "replay") -> ReplayResult:
+    """``rec``: the recording already read from ``path`` (read it once for several replays)."""
+    rec = rec if rec is not None else read_recording(path)
     overrides = dict(overrides or {})
     eng = make_engine(rec, overrides)
     end_tick = rec.report["tick"] if rec.report else None
-    bar = _progress(rec) if progress else None
+    bar = _progress(rec, desc) if progress else None
     compared, max_diff, identical = 0, 0.0, True
 
     def run_to(tick: int):
@@ -115,9 +118,92 @@ def replay(path, overrides: dict | None = None, progress: bool = False) -> Repla
     return ReplayResult(eng.report(), compared, max_diff, identical and compared > 0, rec.truncated, eng)
 
 
-def _progress(rec: RecordingData):
+def _progress(rec: RecordingData, desc: str = "replay"):
     from tqdm import tqdm
 
     ticks = [m["tick"] for _, m in rec.events]
     total = rec.report["tick"] if rec.report else (max(ticks) if ticks else 0)
-    return tqdm(total=max(0, total - int(rec.meta.get("tick", 0))), unit="tick", unit_scale=True, desc="replay", mininterval=0.5)
+    return tqdm(total=max(0, total - int(rec.meta.get("tick", 0))), unit="tick", unit_scale=True, desc=desc, mininterval=0.5)
+
+
+# ------------------------------------------------------------------ what-if
+@dataclass
+class WhatIf:
+    """The recording replayed twice: with its own parameters and with ``overrides``."""
+
+    overrides: dict
+    original: ReplayResult
+    what_if: ReplayResult
+
+    def difference(self) -> dict:
+        return report_difference(self.original.report, self.what_if.report)
+
+    def to_json(self) -> dict:
+        """``--report FILE``: both reports and their difference (what-if minus original)."""
+        return {"overrides": dict(self.overrides), "original": self.original.report, "what_if": self.what_if.report,
+                "difference": self.difference()}
+
+
+def what_if(path, overrides: dict, progress: bool = False, rec: RecordingData | None = None) -> WhatIf:
+    rec = rec if rec is not None else read_recording(path)
+    original = replay(path, {}, progress, rec=rec, desc="original")
+    changed = replay(path, overrides, progress, rec=rec, desc="what-if")
+    return WhatIf(dict(overrides), original, changed)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def report_difference(a: dict, b: dict) -> dict:
+    """``b - a`` field by field, nested like the reports: numbers give their difference, any
+    other value None (equal) or ``{"original": a, "what_if": b}``; a field only one has: None."""
+    out = {}
+    for k in list(a) + [k for k in b if k not in a]:
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out[k] = report_difference(x, y)
+        elif _number(x) and _number(y):
+            out[k] = y - x
+        else:
+            out[k] = None if x == y else {"original": x, "what_if": y}
+    return out
+
+
+def flatten(report: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    out = {}
+    for k, v in report.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _cell(v) -> str:
+    if _number(v):
+        return f"{v:.6g}"
+    return "-" if v is None else str(v)
+
+
+def format_what_if(w: WhatIf) -> str:
+    """The two reports side by side: field, original, what-if, difference (``*``: changed)."""
+    a, b = flatten(w.original.report), flatten(w.what_if.report)
+    rows = [("field", "original", "what-if", "difference")]
+    for k in list(a) + [k for k in b if k not in a]:
+        x, y = a.get(k), b.get(k)
+        if _number(x) and _number(y):
+            d = y - x
+            diff = "0" if d == 0 else f"{d:+.4g}"
+        else:
+            diff = "same" if x == y else "changed"
+        rows.append((k, _cell(x), _cell(y), diff))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    lines = []
+    for i, r in enumerate(rows):
+        mark = " " if i == 0 or r[3] in ("0", "same") else "*"
+        lines.append(f"{mark} {r[0]:<{widths[0]}}  {r[1]:>{widths[1]}}  {r[2]:>{widths[2]}}  {r[3]:>{widths[3]}}")
+        if i == 0:
+            lines.append("  " + "  ".join("-" * w for w in widths))
+    return "\n".join(lines)

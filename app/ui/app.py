@@ -32,6 +32,7 @@ from pathlib import Path
 import viser
 
 from app.api.security import OriginPolicy, is_loopback
+from app.data import STATIC_DIR  # the top-level static/ (installed as app/static)
 from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.ui import guard
@@ -43,7 +44,6 @@ from app.ui.tuning import CommandWorker, Job, TuningPanel
 
 FRAME_HZ = 30.0
 MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two frames
-STATIC_DIR = Path(__file__).with_name("static")
 
 
 def help_markdown() -> str:
@@ -62,6 +62,21 @@ def help_markdown() -> str:
                  "ω_n = √k_r and damping ratio ζ = b_r / (2√k_r). Every change goes through the same "
                  "validation as the HTTP API; a refused value is named in red and the control goes back."]
     return text + "\n".join(rows)
+
+
+def open_viser(host: str, port: int, label: str) -> viser.ViserServer:
+    """viser on exactly ``host:port`` (0: a free one): viser would move a busy port silently to
+    the next, so a taken port is a :class:`~app.ports.PortInUse` naming it (:mod:`app.ports`)."""
+    from app.ports import check_free, claimed
+
+    check_free(host, port, "UI", "--ui-port")
+    server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+    try:
+        claimed(port, server.get_port(), "UI", host, "--ui-port")  # taken between the check and the bind
+    except Exception:
+        server.stop()
+        raise
+    return server
 
 
 def setup_theme(server: viser.ViserServer, title: str = "riskspace"):
@@ -151,8 +166,8 @@ class UiServer:
         self._open_to_all: set[str] = set()  # shared widgets every browser may use (STOP)
         self._read_only_sends: dict[int, tuple[object, int]] = {}  # locked browsers: (client, sends left)
         self._read_only_lock = threading.Lock()
-        self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
-        self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
+        self.server = open_viser(host, port, "riskspace")  # a busy port is an error, not the next one
+        self.port = self.server.get_port()  # the one bound (port 0: the OS's choice)
         guard.register_policy(self.port, policy)
         # before any widget exists: a browser that connects while the page is being built is gated too
         guard.install_message_filter(self.server, self.gate.may_change, allowed_uuids=lambda: self._open_to_all,

@@ -27,7 +27,7 @@ import viser
 from app.runtime.recording import RecordingError, read_recording
 from app.runtime.replay import apply_event, make_engine
 from app.ui import guard
-from app.ui.app import help_markdown, setup_theme
+from app.ui.app import help_markdown, open_viser, setup_theme
 from app.ui.plots import History, PlotsView
 from app.ui.scene import SceneView
 from app.ui.status import badge_html, status_html
@@ -139,7 +139,7 @@ class ReplayViewer:
             raise RecordingError("the recording has no ticks to show")
         self.data = data
         guard.check_installed()  # the same Origin/Host check as the live UI (default rules)
-        self.server = viser.ViserServer(host=host, port=port, label="riskspace replay", verbose=False)
+        self.server = open_viser(host, port, "riskspace replay")  # a busy port is an error, not the next one
         self.port = self.server.get_port()
         self.url = f"http://{host}:{self.port}"
         self.robot = RobotModel()

@@ -3,17 +3,18 @@ pseudo-terminals until Ctrl-C, and a matching drives file (``riskspace serve --d
 
 from __future__ import annotations
 
-import argparse
 import signal
 import threading
 
+from app.cli_args import OneLineParser
 from app.drives.emulator.rig import DriveEmulator
 from app.drives.protocol.framing import BAUD_RATES
+from app.robot.dh import load_dh
 
 
 def emulator_main(argv=None) -> int:
     """``riskspace drives-emulator``: emulated drives on pseudo-terminals until Ctrl-C."""
-    ap = argparse.ArgumentParser(prog="riskspace drives-emulator",
+    ap = OneLineParser(prog="riskspace drives-emulator",  # a usage error is one line (app.cli_args)
                                  description="Emulate FAULHABER MCDC 3006 S drives for the arm's joints on pseudo-terminals "
                                              "and write a matching drives file (riskspace serve --drives FILE).")
     ap.add_argument("--out", default="drives.toml", help="drives file to write (default drives.toml)")
@@ -27,6 +28,9 @@ def emulator_main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.drives_per_port < 1:
         ap.error("--drives-per-port must be >= 1")
+    n_joints = len(load_dh().joints)
+    if args.q0 and len(args.q0) != n_joints:
+        ap.error(f"--q0 takes one angle per joint ({n_joints}), got {len(args.q0)}")
     emu = DriveEmulator.for_joints(drives_per_port=args.drives_per_port, baud=args.baud, encres=args.encres,
                                    gear_ratio=args.gear_ratio, q0_rad=args.q0 or None, char_delay=not args.no_char_delay)
     stop = threading.Event()
