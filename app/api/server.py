@@ -1,5 +1,12 @@
 """HTTP API (DESIGN §5) on FastAPI: JSON in and out, OpenAPI at ``/openapi.json`` and ``/docs``.
 
+``/docs`` (Swagger UI) and ``/redoc`` work offline: their scripts and styles come from the
+fastapi-offline package, served by this server (``/static-offline-docs/``), never from a CDN.
+Every route with a body has a pydantic model in the schema (``components/schemas``);
+``PATCH /api/params`` and ``POST /api/skeleton`` read theirs raw and validate with the model
+(:data:`ParamsPatch`, each field checked by :func:`app.runtime.params.validate_one`) or the
+intake (:class:`SkeletonFrame` documents what ``parse_frame`` checks).
+
 Errors are 4xx with ``{"error": message, "field": name}`` and leave the state unchanged.
 
 * In front of every route (:class:`~app.api.security.GuardMiddleware`): ``Host`` must name this
@@ -25,13 +32,14 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import uvicorn
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi_offline import FastAPIOffline
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, create_model
 
 from app import __version__
 from app.api.security import GuardMiddleware, OriginPolicy, is_loopback  # noqa: F401 - is_loopback: cli
@@ -70,15 +78,66 @@ class DrivesBody(_Body):
     action: Literal["arm", "disarm", "estop"] = Field(description="arm needs the token, always")
 
 
-PARAMS_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-    "type": "object", "title": "ParamsPatch", "description": "a flat {name: value} of GET /api/params names; unknown names: 422",
-    "additionalProperties": {"anyOf": [{"type": "number"}, {"type": "string"}, {"type": "boolean"}]}}}}}}
-SKELETON_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-    "type": "object", "title": "SkeletonFrame", "description": "one skel/1 frame (README: Feeding a live Kinect); at most 1 MB",
-    "required": ["schema", "t", "sensor", "units", "frame", "bodies"],
-    "properties": {"schema": {"const": "skel/1"}, "t": {"type": "number"},
-                   "sensor": {"enum": ["kinect_v1", "kinect_v2", "azure_kinect"]}, "units": {"enum": ["m", "mm"]},
-                   "frame": {"enum": ["camera", "robot"]}, "bodies": {"type": "array"}}}}}}}
+def _param_field(name: str, spec: P.Spec):
+    """One parameter as a typed, documented field, validated by :func:`app.runtime.params.validate_one`
+    (the same check and message as ``--set`` and the UI; ParamError names the field)."""
+    kind = {"float": float, "bool": bool, "choice": Literal[spec.choices] if spec.choices else str}[spec.kind]
+    extra = {"ge": spec.lo, "le": spec.hi} if spec.kind == "float" else {}
+    unit = f" [{spec.unit}]" if spec.unit else ""
+    check = BeforeValidator(lambda v, _name=name: P.validate_one(_name, v))
+    return Annotated[kind, check], Field(default=None, description=f"{spec.help}{unit}; default {spec.default}", **extra)
+
+
+ParamsPatch = create_model(
+    "ParamsPatch", __base__=_Body, __doc__="Any of GET /api/params's names with a new value; the others keep theirs. "
+    "Unknown names and out-of-range values: 422 naming the field, nothing changed.",
+    **{name: _param_field(name, spec) for name, spec in P.SPECS.items()})
+
+
+class SkeletonBody(_Body):
+    id: int = Field(description="the sensor's body (person) id")
+    joints: list[list[float]] = Field(description="per joint [x, y, z, confidence 0|1|2] in the frame's units, "
+                                                  "the sensor's joint count and order")
+
+
+class SkeletonFrame(_Body):
+    """One ``skel/1`` frame (README: Feeding a live Kinect), at most 1 MB. Validated, ordered per
+    sensor and counted by the intake (:func:`app.skeleton.format.parse_frame`), not by this model:
+    a refused frame is 400 naming its reason."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    schema_: Literal["skel/1"] = Field(alias="schema")
+    t: float = Field(description="the sensor's time stamp [s], increasing per sensor")
+    sensor: Literal["kinect_v1", "kinect_v2", "azure_kinect"]
+    units: Literal["m", "mm"]
+    frame: Literal["camera", "robot"] = Field(description="camera: moved by serve --camera's extrinsics")
+    bodies: list[SkeletonBody]
+
+
+RAW_BODIES = {"/api/params": ParamsPatch, "/api/skeleton": SkeletonFrame}  # bodies the routes read raw (own checks)
+
+
+def _raw_body(model) -> dict:
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+
+
+def _add_raw_body_schemas(app: FastAPI) -> None:
+    """Put the models of :data:`RAW_BODIES` into the OpenAPI components their routes refer to."""
+    build = app.openapi
+
+    def openapi():
+        if app.openapi_schema is None:
+            spec = build()
+            schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+            for model in RAW_BODIES.values():
+                js = model.model_json_schema(ref_template="#/components/schemas/{model}", by_alias=True)
+                schemas.update(js.pop("$defs", {}))
+                schemas[model.__name__] = js
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 class ApiError(Exception):
@@ -98,8 +157,10 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
     arm_token = arm_token if arm_token is not None else token
     policy = OriginPolicy(host, allow_origins, allow_hosts)
     api_source = ApiSource(lambda frame, _received: engine.push_frame(frame, "api"), engine.rejects)
-    app = FastAPI(title="riskspace", version=__version__,
-                  description="Risk-space virtual impedance control server: state, parameters, scenarios, skeletons, recordings, drives.")
+    # /docs and /redoc from the Swagger UI / ReDoc files inside the fastapi-offline package: no CDN
+    app = FastAPIOffline(title="riskspace", version=__version__, swagger_ui_parameters={"validatorUrl": None},
+                         description="Risk-space virtual impedance control server: state, parameters, scenarios, skeletons, recordings, drives.")
+    _add_raw_body_schemas(app)
 
     @app.exception_handler(ApiError)
     async def _api_error(_req, exc: ApiError):
@@ -111,7 +172,14 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
         first = errs[0] if errs else {}
         loc = [str(x) for x in first.get("loc", ()) if x != "body"]
         field = ".".join(loc) or "body"
-        return JSONResponse(status_code=422, content={"error": f"{field}: {first.get('msg', 'invalid')}", "field": field})
+        kind = first.get("type")
+        cause = (first.get("ctx") or {}).get("error")
+        if isinstance(cause, ParamError):  # the parameters' own validation (validate_one): its message
+            return JSONResponse(status_code=422, content={"error": str(cause), "field": cause.field})
+        msg = first.get("msg", "invalid")
+        if kind == "extra_forbidden":
+            msg = "unknown field" + (f"; known: {', '.join(P.SPECS)}" if _req.url.path == "/api/params" else "")
+        return JSONResponse(status_code=422, content={"error": f"{field}: {msg}", "field": field})
 
     def _token_ok(request: Request, want: str) -> bool:
         got = request.headers.get("x-riskspace-token") or ""
@@ -160,14 +228,16 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
     def get_params():
         return {"values": dict(engine.params), "specs": P.describe()}
 
-    @app.patch("/api/params", dependencies=[Depends(auth)], openapi_extra=PARAMS_BODY)
+    @app.patch("/api/params", dependencies=[Depends(auth)], openapi_extra=_raw_body(ParamsPatch))
     async def patch_params(request: Request):
-        try:
-            body = await request.json()
+        try:  # any Content-Type, as before the model existed
+            raw = json.loads(await request.body())
         except ValueError as exc:
             raise ApiError(400, f"body is not JSON: {exc}", "body") from exc
-        if not isinstance(body, dict):
-            raise ApiError(422, "body: a JSON object {name: value}", "body")
+        try:
+            body = ParamsPatch.model_validate(raw).model_dump(exclude_unset=True)
+        except ValidationError as exc:
+            raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from exc
         current = dict(engine.params)
         moving = [k for k in ARMED_PARAMS if k in body and body[k] != current.get(k)]
         if moving:
@@ -192,7 +262,7 @@ def create_app(engine, recordings_dir: Path, token: str | None = None, drives=No
             refuse_if_armed(body.action, "action")
         return call(engine.run_action, body.action, body.steps)
 
-    @app.post("/api/skeleton", dependencies=[Depends(auth)], openapi_extra=SKELETON_BODY)
+    @app.post("/api/skeleton", dependencies=[Depends(auth)], openapi_extra=_raw_body(SkeletonFrame))
     async def skeleton(request: Request):
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "application/json":
