@@ -179,6 +179,7 @@ def _engine_from_args(args, realtime: bool, process: bool = False):
     cfg = EngineConfig(rate_hz=args.rate, realtime=realtime, seed=args.seed, scenario=scenario, source=source,
                        T_robot_camera=camera, stale_after_s=args.stale_after, noise_m=args.noise, latency_s=args.latency,
                        joint_limits=limits)
+    _warm_kernels()  # every input checked above: now the first run's compile (its notice and progress)
     if process:  # the live loop gets its own interpreter (see app.runtime.process)
         from app.runtime.process import EngineProcess
 
@@ -218,7 +219,6 @@ def _cmd_serve(args) -> int:
     _check_serve_ports(args)
     _check_file_source(args.source)
     _check_out_dir(args.recordings, "--recordings")
-    _warm_kernels()
     sys.setswitchinterval(2e-4)  # the drive streamer's thread gets the GIL back within 0.2 ms
     with contextlib.ExitStack() as running:  # stopped in reverse order, also when starting fails
         engine = _engine_from_args(args, realtime=True, process=True)
@@ -272,7 +272,6 @@ def _cmd_record(args) -> int:
     _check_out_file(out, "--out")
     _check_out_file(args.report, "--report")
     _check_file_source(args.source)
-    _warm_kernels()
     live = args.source.startswith(("udp:", "osc:"))
     realtime = live or args.realtime
     engine = _engine_from_args(args, realtime=realtime)

@@ -80,15 +80,18 @@ def ensure_kernels(stream=None, warm_up=_warm_up, poll_s: float = 0.25, quiet_s:
     total = expected_kernels()
     done = threading.Event()
     shown = []
-    wait_s = 0.0 if not index_files() else quiet_s
+    if not index_files():  # nothing cached: say so before the compile starts
+        shown.append(True)
+        print(NOTICE, file=stream, flush=True)
 
     def watch():
-        if done.wait(wait_s):
+        if not shown and done.wait(quiet_s):
             return
         from tqdm import tqdm
 
-        shown.append(True)
-        print(NOTICE, file=stream, flush=True)
+        if not shown:
+            shown.append(True)
+            print(NOTICE, file=stream, flush=True)
         with tqdm(total=total, unit="kernel", desc="kernels", file=stream, mininterval=poll_s,
                   bar_format="{desc}: {n}/{total} {bar} {elapsed}") as bar:
             while not done.wait(poll_s):
