@@ -45,7 +45,7 @@ def index_files() -> list[Path]:
 
 def expected_kernels() -> int:
     """An estimate of the cached kernels (the ``@njit`` functions not inlined) for the bar."""
-    return sum(len(_CACHED_NJIT.findall(p.read_text())) for p in kernel_sources()) or 1
+    return sum(len(_CACHED_NJIT.findall(p.read_text(encoding="utf-8"))) for p in kernel_sources()) or 1
 
 
 def _marker() -> Path:
@@ -55,7 +55,7 @@ def _marker() -> Path:
 def kernels_warm() -> bool:
     """True when a previous warm-up left its marker and every index file it listed is there."""
     try:
-        listed = json.loads(_marker().read_text())["index_files"]
+        listed = json.loads(_marker().read_text(encoding="utf-8"))["index_files"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
     return bool(listed) and all((cache_dir() / name).is_file() for name in listed)
