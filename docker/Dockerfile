@@ -9,9 +9,10 @@
 # (the container user needs the devices' group, usually dialout: add --group-add dialout).
 FROM python:3.11-slim
 WORKDIR /app
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY app ./app
 COPY robot_description ./robot_description
+COPY static ./static
 RUN pip install --no-cache-dir .
 ENV NUMBA_CACHE_DIR=/tmp/numba-cache
 EXPOSE 8080 8000
