@@ -1,9 +1,10 @@
 """The ``riskspace`` command line (same as ``python -m app``).
 
-One function per command (``_cmd_NAME(args) -> exit code``), all run by :func:`run_command`: a
-user's mistake (a missing or wrong file, a busy port, a bad value) is one line on stderr,
-``riskspace CMD: what is wrong``, and exit code 2; never a traceback (``RISKSPACE_DEBUG=1``
-shows it). Usage errors are one line too (:class:`app.cli_args.OneLineParser`).
+One function per command (``_cmd_NAME(args) -> exit code``), all run by
+:func:`app.cli_args.run_command`: a user's mistake (a missing or wrong file, a busy port, a bad
+value) is one line on stderr, ``riskspace CMD: what is wrong``, and exit code 2; never a
+traceback (``RISKSPACE_DEBUG=1`` shows it). Usage errors are one line too
+(:class:`app.usage.OneLineParser`).
 """
 
 from __future__ import annotations
@@ -14,86 +15,9 @@ import os
 import sys
 from pathlib import Path
 
-from app.cli_args import OneLineParser, host_entry, port_number, positive_float, positive_int
+from app.cli_args import check_file_source, check_out_dir, check_out_file, host_entry, run_command
 from app.errors import RiskspaceError
-
-
-def _user_errors() -> tuple[type[BaseException], ...]:
-    """What a user's input can raise: our own errors, an unreadable recording, the OS's file
-    and socket errors."""
-    from app.runtime.recording import RecordingError
-
-    return RiskspaceError, RecordingError, OSError
-
-
-def _one_line(exc: BaseException) -> str:
-    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
-        text = f"{exc.filename}: {exc.strerror}"
-    else:
-        text = str(exc) or type(exc).__name__
-    return " ".join(text.split())  # one line, whatever the message
-
-
-def run_command(name: str, fn, *args) -> int:
-    """``fn(*args)``'s exit code; a user error -> ``riskspace NAME: message`` on stderr, 2."""
-    try:
-        return fn(*args)
-    except KeyboardInterrupt:
-        print(f"riskspace {name}: interrupted", file=sys.stderr)
-        return 130
-    except _user_errors() as exc:
-        if os.environ.get("RISKSPACE_DEBUG"):
-            raise
-        print(f"riskspace {name}: {_one_line(exc)}", file=sys.stderr)
-        return 2
-
-
-def _check_file_source(spec: str) -> None:
-    """``file:PATH``: a file whose first lines hold a skel/1 frame (a wrong file is refused
-    here, not played as silence)."""
-    if not spec.startswith("file:"):
-        return
-    from app.errors import ParamError
-    from app.skeleton.ndjson import NdjsonReader
-
-    path = Path(spec[5:])
-    if not path.is_file():
-        raise ParamError("source", f"{path}: no such file (expected an NDJSON file of skel/1 frames)")
-    errors: list[str] = []
-
-    class _Enough(Exception):
-        pass
-
-    def bad(_reason, msg):
-        errors.append(msg)
-        if len(errors) >= 100:  # a hundred bad lines and no frame: the wrong file
-            raise _Enough
-
-    with open(path, "rb") as f:
-        try:
-            for _ in NdjsonReader(f, path.name, bad):
-                return
-        except _Enough:
-            pass
-    why = errors[0] if errors else "no frame in it"
-    raise ParamError("source", f"{path}: not an NDJSON file of skel/1 frames ({why})")
-
-
-def _check_out_file(path, flag: str) -> None:
-    """An output file's folder must exist and the path must not be a folder."""
-    if not path:
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise RiskspaceError(f"{flag} {p}: is a folder, expected a file name")
-    if not p.parent.is_dir():
-        raise RiskspaceError(f"{flag} {p}: folder {p.parent} does not exist")
-
-
-def _check_out_dir(path, flag: str) -> None:
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise RiskspaceError(f"{flag} {p}: is a file, expected a folder")
+from app.usage import OneLineParser, port_number, positive_float, positive_int
 
 
 def _warm_kernels() -> None:
@@ -109,7 +33,7 @@ def _cmd_reproduce(args) -> int:
     if args.which not in (*SIMS, "all"):
         print(f"riskspace reproduce: unknown simulation {args.which!r}; choose one of {', '.join((*SIMS, 'all'))}", file=sys.stderr)
         return 2
-    _check_out_dir(args.out, "--out")
+    check_out_dir(args.out, "--out")
     _warm_kernels()
     results = reproduce(args.which, Path(args.out))
     for name, m in results.items():
@@ -217,8 +141,8 @@ def _cmd_serve(args) -> int:
     from app.api.server import ApiServer, create_app, is_loopback
 
     _check_serve_ports(args)
-    _check_file_source(args.source)
-    _check_out_dir(args.recordings, "--recordings")
+    check_file_source(args.source)
+    check_out_dir(args.recordings, "--recordings")
     sys.setswitchinterval(2e-4)  # the drive streamer's thread gets the GIL back within 0.2 ms
     with contextlib.ExitStack() as running:  # stopped in reverse order, also when starting fails
         engine = _engine_from_args(args, realtime=True, process=True)
@@ -269,9 +193,9 @@ def _cmd_record(args) -> int:
     out = Path(args.out)
     if out.suffix != ".mcap":
         out = out.with_suffix(".mcap")
-    _check_out_file(out, "--out")
-    _check_out_file(args.report, "--report")
-    _check_file_source(args.source)
+    check_out_file(out, "--out")
+    check_out_file(args.report, "--report")
+    check_file_source(args.source)
     live = args.source.startswith(("udp:", "osc:"))
     realtime = live or args.realtime
     engine = _engine_from_args(args, realtime=realtime)
@@ -313,7 +237,7 @@ def _cmd_replay(args) -> int:
     run = Path(args.run)
     if not run.is_file():
         raise RiskspaceError(f"{run}: no such recording (expected RUN.mcap from riskspace record or the UI)")
-    _check_out_file(args.report, "--report")
+    check_out_file(args.report, "--report")
     rec = read_recording(run)  # a wrong file is refused before anything compiles
     if args.ui:
         from app.ports import check_free
@@ -350,7 +274,7 @@ def _cmd_evaluate(args) -> int:
     if args.export_motions:
         from app.sim.motions import export_motions
 
-        _check_out_dir(args.export_motions, "--export-motions")
+        check_out_dir(args.export_motions, "--export-motions")
         paths = export_motions(args.export_motions, select_motions(args.motions, args.only))
         print(f"wrote {len(paths)} motions to {args.export_motions} (edit them, then --motions {args.export_motions})")
         if not args.out:
@@ -358,7 +282,7 @@ def _cmd_evaluate(args) -> int:
     if not args.out:
         print("riskspace evaluate: --out DIR is required (or --export-motions DIR alone)", file=sys.stderr)
         return 2
-    _check_out_dir(args.out, "--out")
+    check_out_dir(args.out, "--out")
     overrides = P.parse_assignments(args.set or [])
     motions = select_motions(args.motions, args.only, args.duration)
     _warm_kernels()

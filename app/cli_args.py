@@ -1,52 +1,18 @@
-"""Argument parsing shared by every ``riskspace`` command: a user's mistake is one line.
+"""Arguments of every ``riskspace`` command checked: a user's mistake is one line.
 
-:class:`OneLineParser` reports a usage error as ``riskspace CMD: MESSAGE (riskspace CMD --help)``
-on stderr with exit code 2 (argparse would print the whole usage block first); the ``type=``
-helpers refuse values that make no sense before anything starts.
+The ``check_*`` helpers refuse wrong files before anything runs; :func:`run_command` turns what
+a user's input can raise into ``riskspace CMD: what is wrong`` and exit code 2
+(``RISKSPACE_DEBUG=1``: the traceback). Usage errors and ``type=`` checks: :mod:`app.usage`.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import os
 import sys
+from pathlib import Path
 
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):  # noqa: D102 - argparse's hook
-        print(f"{self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
-        raise SystemExit(2)
-
-
-def positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return v
-
-
-def port_number(text: str) -> int:
-    """A TCP port 1..65535, or 0: the OS picks a free one (the command prints it)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= v < 65536:
-        raise argparse.ArgumentTypeError(f"a port is 1..65535 (0: a free one), got {v}")
-    return v
+from app.errors import RiskspaceError
 
 
 def host_entry(text: str) -> str:
@@ -56,3 +22,81 @@ def host_entry(text: str) -> str:
     if not text or split_host(text) is None:
         raise argparse.ArgumentTypeError(f"expected NAME or NAME:PORT, got {text!r}")
     return text
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """What a user's input can raise: our own errors, an unreadable recording, the OS's file
+    and socket errors."""
+    from app.runtime.recording import RecordingError
+
+    return RiskspaceError, RecordingError, OSError
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())  # one line, whatever the message
+
+
+def run_command(name: str, fn, *args) -> int:
+    """``fn(*args)``'s exit code; a user error -> ``riskspace NAME: message`` on stderr, 2."""
+    try:
+        return fn(*args)
+    except KeyboardInterrupt:
+        print(f"riskspace {name}: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        if os.environ.get("RISKSPACE_DEBUG"):
+            raise
+        print(f"riskspace {name}: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def check_file_source(spec: str) -> None:
+    """``file:PATH``: a file whose first lines hold a skel/1 frame (a wrong file is refused
+    here, not played as silence)."""
+    if not spec.startswith("file:"):
+        return
+    from app.errors import ParamError
+    from app.skeleton.ndjson import NdjsonReader
+
+    path = Path(spec[5:])
+    if not path.is_file():
+        raise ParamError("source", f"{path}: no such file (expected an NDJSON file of skel/1 frames)")
+    errors: list[str] = []
+
+    class _Enough(Exception):
+        pass
+
+    def bad(_reason, msg):
+        errors.append(msg)
+        if len(errors) >= 100:  # a hundred bad lines and no frame: the wrong file
+            raise _Enough
+
+    with open(path, "rb") as f:
+        try:
+            for _ in NdjsonReader(f, path.name, bad):
+                return
+        except _Enough:
+            pass
+    why = errors[0] if errors else "no frame in it"
+    raise ParamError("source", f"{path}: not an NDJSON file of skel/1 frames ({why})")
+
+
+def check_out_file(path, flag: str) -> None:
+    """An output file's folder must exist and the path must not be a folder."""
+    if not path:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise RiskspaceError(f"{flag} {p}: is a folder, expected a file name")
+    if not p.parent.is_dir():
+        raise RiskspaceError(f"{flag} {p}: folder {p.parent} does not exist")
+
+
+def check_out_dir(path, flag: str) -> None:
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise RiskspaceError(f"{flag} {p}: is a file, expected a folder")

@@ -6,7 +6,6 @@ and no traceback: a missing file, a file of the wrong type, a busy port (servers
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal

@@ -24,9 +24,8 @@ Errors are 4xx with ``{"error": message, "field": name}`` and leave the state un
 
 from __future__ import annotations
 
-import json
-
 import hmac
+import json
 import re
 import socket
 import threading

@@ -38,8 +38,8 @@ import cv2
 import numpy as np
 import tomli_w
 
-from app.cli_args import OneLineParser
 from app.errors import ConfigError, ParamError, RiskspaceError
+from app.usage import OneLineParser
 
 RIGID_TOL = 1e-3  # max |R^T R - I| element, |det R - 1|, |last row - (0 0 0 1)|
 MAX_TRANSLATION_M = 50.0
@@ -269,7 +269,7 @@ def _load_points_toml(path: Path):
 
 # ------------------------------------------------------------------------------------ CLI
 def build_calibrate_parser(prog: str = "riskspace calibrate") -> argparse.ArgumentParser:
-    ap = OneLineParser(  # a usage error is one line (app.cli_args)
+    ap = OneLineParser(  # a usage error is one line (app.usage)
         prog=prog,
         description=(
             "Estimate the camera -> robot extrinsics (a rigid 4x4 transform, p_robot = T p_camera) "

@@ -6,15 +6,15 @@ from __future__ import annotations
 import signal
 import threading
 
-from app.cli_args import OneLineParser
 from app.drives.emulator.rig import DriveEmulator
 from app.drives.protocol.framing import BAUD_RATES
 from app.robot.dh import load_dh
+from app.usage import OneLineParser
 
 
 def emulator_main(argv=None) -> int:
     """``riskspace drives-emulator``: emulated drives on pseudo-terminals until Ctrl-C."""
-    ap = OneLineParser(prog="riskspace drives-emulator",  # a usage error is one line (app.cli_args)
+    ap = OneLineParser(prog="riskspace drives-emulator",  # a usage error is one line (app.usage)
                                  description="Emulate FAULHABER MCDC 3006 S drives for the arm's joints on pseudo-terminals "
                                              "and write a matching drives file (riskspace serve --drives FILE).")
     ap.add_argument("--out", default="drives.toml", help="drives file to write (default drives.toml)")
