@@ -19,32 +19,25 @@ class OneLineParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def positive_float(text: str) -> float:
+def _parse(text: str, cast, what: str, ok, need: str):
+    """``cast(text)`` if it parses and ``ok`` holds, else argparse's one-line type error."""
     try:
-        v = float(text)
+        v = cast(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not ok(v):
+        raise argparse.ArgumentTypeError(f"{need}, got {text!r}")
     return v
+
+
+def positive_float(text: str) -> float:
+    return _parse(text, float, "a number", lambda v: math.isfinite(v) and v > 0, "expected a positive number")
 
 
 def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return v
+    return _parse(text, int, "a whole number", lambda v: v > 0, "expected a positive whole number")
 
 
 def port_number(text: str) -> int:
     """A TCP port 1..65535, or 0: the OS picks a free one (the command prints it)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= v < 65536:
-        raise argparse.ArgumentTypeError(f"a port is 1..65535 (0: a free one), got {v}")
-    return v
+    return _parse(text, int, "a port number", lambda v: 0 <= v < 65536, "a port is 1..65535 (0: a free one)")
