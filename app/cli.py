@@ -175,6 +175,8 @@ def _cmd_serve(args) -> int:
                           lock_changes=beyond, **allow)
             running.callback(ui.stop)
             print(f"UI {ui.url}", flush=True)
+        if drives is not None:  # on exit the drives stop first, as ever (shutdown is idempotent)
+            running.callback(drives.shutdown, "process exiting")
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
