@@ -33,6 +33,7 @@ from pathlib import Path
 import viser
 
 from app.api.security import OriginPolicy, is_loopback
+from app.data import STATIC_DIR  # the top-level static/ (installed as app/static)
 from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.ui import guard, page
@@ -49,7 +50,6 @@ SLOW_S = 0.1  # plots, control values, run tab
 DRIVES_S = 0.5
 STARTING_WORDS = "compiling the control kernels (first run only, about 20 s); this page fills in by itself"
 MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two frames
-STATIC_DIR = Path(__file__).with_name("static")
 
 
 def help_markdown() -> str:
@@ -68,6 +68,21 @@ def help_markdown() -> str:
                  "ω_n = √k_r and damping ratio ζ = b_r / (2√k_r). Every change goes through the same "
                  "validation as the HTTP API; a refused value is named in red and the control goes back."]
     return text + "\n".join(rows)
+
+
+def open_viser(host: str, port: int, label: str) -> viser.ViserServer:
+    """viser on exactly ``host:port`` (0: a free one): viser would move a busy port silently to
+    the next, so a taken port is a :class:`~app.ports.PortInUse` naming it (:mod:`app.ports`)."""
+    from app.ports import check_free, claimed
+
+    check_free(host, port, "UI", "--ui-port")
+    server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+    try:
+        claimed(port, server.get_port(), "UI", host, "--ui-port")  # taken between the check and the bind
+    except Exception:
+        server.stop()
+        raise
+    return server
 
 
 def setup_theme(server: viser.ViserServer, title: str = "riskspace"):
@@ -127,8 +142,8 @@ class UiServer:
         self._read_only_lock = threading.Lock()
         self._attached = False
         self._stop = threading.Event()
-        self.server = viser.ViserServer(host=host, port=port, label="riskspace", verbose=False)
-        self.port = self.server.get_port()  # a busy port is bumped silently: this is the real one
+        self.server = open_viser(host, port, "riskspace")  # a busy port is an error, not the next one
+        self.port = self.server.get_port()  # the one bound (port 0: the OS's choice)
         guard.register_policy(self.port, policy)
         page.register_title(self.port, "riskspace")
         # before any widget exists: a browser that connects while the page is being built is gated too
