@@ -1,5 +1,4 @@
-"""Compiled (numba) fast paths of the control law, the Cartesian task, the joint-limit box, SSM,
-and the fused tick.
+"""Compiled (numba) fast paths of the control law, the Cartesian task, the joint-limit box and SSM.
 
 Each kernel computes exactly what its plain numpy counterpart computes and is checked against
 it in ``tests/test_control.py`` and ``tests/test_limits_ssm.py``:
@@ -10,12 +9,11 @@ it in ``tests/test_control.py`` and ``tests/test_limits_ssm.py``:
 * :func:`acceleration_box`, :func:`prioritised_saturation` — the same names in
   :mod:`app.control.limits` (joint limits as a box on qdd; the task cut before the avoidance);
 * :func:`ssm_margin` — :func:`app.control.ssm.ssm_margin`;
-* :func:`fused_vic_tick` — :class:`app.control.tick.ControlTick`'s composed path, in one call.
 
 Constants and codes (SIGMA_FLOOR, ORIENTATION_FADE_R, PSI_CODES, BIND_*, the region indices) are
-owned by the numpy modules and imported here. :func:`vic_law` returns a :class:`LawResult`. The
-fused tick returns a plain tuple (numba boxes a NamedTuple at about twice a tuple's cost, and it
-runs at 20 kHz) that :class:`FusedTick` names: ``FusedTick._make(fused_vic_tick(...))``.
+owned by the numpy modules and imported here. :func:`vic_law` returns a :class:`LawResult`. Each
+building block has an ``*_into`` form writing into caller-owned arrays, allocating nothing: the
+fused tick (:mod:`app.control.fused._kernels`) runs on those.
 
 The numpy versions are the readable statement of the maths (and the oracle); these exist only
 because the paper's loop runs at 20 kHz and numpy's per-call overhead alone exceeds 50 us.
@@ -31,10 +29,8 @@ from numba import njit
 from app.control.impedance import SIGMA_FLOOR
 from app.control.limits import BIND_ACCEL, BIND_POSITION, BIND_SPEED
 from app.control.regions import REGION_INDEX, S_BO, S_BP, S_O, S_P
-from app.control.tasks import ORIENTATION_FADE_R, TASK_JOINT
-from app.risk._kernels import risk_kernel
+from app.control.tasks import ORIENTATION_FADE_R
 from app.risk.shaping import PSI_CODES
-from app.robot._kernels import link_kernel, tool_kernel
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 _EPS = float(np.finfo(float).eps)
@@ -54,46 +50,36 @@ class LawResult(NamedTuple):
     satinfo: np.ndarray  # (task scale, avoidance scale, joint, bound code): app.control.impedance.saturation_of
 
 
-class FusedTick(NamedTuple):
-    """What :func:`fused_vic_tick` returns, by name (the first seven fields are LawResult's)."""
-
-    qdd: np.ndarray
-    sigma: np.ndarray
-    psi: np.ndarray
-    b_f: float
-    saturated: bool
-    region: int  # index into REGIONS
-    satinfo: np.ndarray
-    risk: tuple  # app.risk._kernels.RiskRows, as a plain tuple
-    tool: tuple  # app.robot._kernels.tool_kernel: app.robot.model.ToolState's fields
-    qdd_o: np.ndarray  # the task's command
-    xd: np.ndarray  # tool point velocity
-    ssm: tuple  # app.control.ssm.SSMState's fields (margin, scale, pair)
-
-
 @njit(**_JIT)
-def _bound(qdd, a_max, use_amax):
+def _bound_into(qdd, a_max, use_amax):
+    """The uniform acceleration bound (the paper's simulations), in place; True when it cut."""
     if not use_amax:
-        return qdd, False
+        return False
     worst = 0.0
     for i in range(qdd.shape[0]):
         v = abs(qdd[i]) / a_max[i]
         if v > worst:
             worst = v
     if worst <= 1.0:
-        return qdd, False
-    return qdd / worst, True
+        return False
+    for i in range(qdd.shape[0]):
+        qdd[i] /= worst
+    return True
 
 
 @njit(**_JIT)
 def acceleration_box(q, qd, dt, q_min, q_max, v_max, a_max):
     """``(lo, hi, bind_lo, bind_hi)`` of :func:`app.control.limits.acceleration_box`."""
     n = q.shape[0]
-    lo = np.empty(n)
-    hi = np.empty(n)
-    blo = np.empty(n, np.int64)
-    bhi = np.empty(n, np.int64)
-    for i in range(n):
+    lo, hi, blo, bhi = np.empty(n), np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64)
+    acceleration_box_into(lo, hi, blo, bhi, q, qd, dt, q_min, q_max, v_max, a_max)
+    return lo, hi, blo, bhi
+
+
+@njit(**_JIT)
+def acceleration_box_into(lo, hi, blo, bhi, q, qd, dt, q_min, q_max, v_max, a_max):
+    """:func:`acceleration_box` written into caller-owned (n,) arrays."""
+    for i in range(q.shape[0]):
         A = a_max[i]
         V = v_max[i]
         room_hi = q_max[i] - q[i]
@@ -134,7 +120,6 @@ def acceleration_box(q, qd, dt, q_min, q_max, v_max, a_max):
             l = b
             h = b
         lo[i], hi[i], blo[i], bhi[i] = l, h, bl, bh
-    return lo, hi, blo, bhi
 
 
 @njit(inline="always", **_JIT)
@@ -164,15 +149,23 @@ def prioritised_saturation(qdd_a, qdd_t, lo, hi, blo, bhi):
     """``(qdd, (task scale, avoidance scale, joint, bound code))`` of
     :func:`app.control.limits.prioritised_saturation`."""
     n = qdd_a.shape[0]
+    out, info = np.empty(n), np.empty(4)
+    prioritised_saturation_into(out, info, np.empty(n), np.empty(n), qdd_a, qdd_t, lo, hi, blo, bhi)
+    return out, info
+
+
+@njit(**_JIT)
+def prioritised_saturation_into(out, info, base, d, qdd_a, qdd_t, lo, hi, blo, bhi):
+    """:func:`prioritised_saturation` written into ``out`` (n,) and ``info`` (4,); ``base`` and
+    ``d`` are (n,) scratch."""
+    n = qdd_a.shape[0]
     inside = True
     for i in range(n):
         tol = 1e-12 * (1.0 + abs(lo[i]) + abs(hi[i]))
         if qdd_a[i] < lo[i] - tol or qdd_a[i] > hi[i] + tol:
             inside = False
-    out = np.empty(n)
-    info = np.array([1.0, 1.0, -1.0, 0.0])
+    info[0], info[1], info[2], info[3] = 1.0, 1.0, -1.0, 0.0
     if inside:
-        base = np.empty(n)
         for i in range(n):
             base[i] = _clip(qdd_a[i], lo[i], hi[i])
         s, j = _largest_scale(base, qdd_t, lo, hi)
@@ -182,9 +175,8 @@ def prioritised_saturation(qdd_a, qdd_t, lo, hi, blo, bhi):
             info[0] = s
             info[2] = j
             info[3] = bhi[j] if qdd_t[j] > 0 else blo[j]
-        return out, info
-    c = np.empty(n)
-    d = np.empty(n)
+        return
+    c = base
     for i in range(n):
         c[i] = _clip(0.0, lo[i], hi[i])
         d[i] = qdd_a[i] - c[i]
@@ -196,10 +188,6 @@ def prioritised_saturation(qdd_a, qdd_t, lo, hi, blo, bhi):
     if j >= 0:
         info[2] = j
         info[3] = bhi[j] if d[j] > 0 else blo[j]
-    return out, info
-
-
-_NO_SAT = np.array([1.0, 1.0, -1.0, 0.0])
 
 
 @njit(**_JIT)
@@ -210,6 +198,22 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
     ``[lo, hi]``; otherwise, with ``use_amax``, the uniform acceleration bound (the paper's sims).
 
     Returns a :class:`LawResult` (``region``: the index into app.control.regions.REGIONS, eq 25)."""
+    n = qd.shape[0]
+    qdd, sigma, psi, info = np.empty(n), np.empty(n), np.empty(n), np.empty(4)
+    k, b_f, sat, region = vic_law_into(
+        qdd, sigma, psi, info, np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n),
+        J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax,
+        lo, hi, blo, bhi, use_box)
+    return LawResult(qdd, sigma[:k].copy(), psi[:k].copy(), b_f, sat, region, info)
+
+
+@njit(**_JIT)
+def vic_law_into(qdd, sigma, psi, info, coef_a, coef_t, qdd_a, qdd_t, s1, s2,
+                 J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax,
+                 lo, hi, blo, bhi, use_box):
+    """:func:`vic_law` written into caller-owned arrays: ``qdd`` (n,), ``sigma[:k]`` and
+    ``psi[:k]`` (n,), ``info`` (4,); ``coef_a, coef_t, qdd_a, qdd_t, s1, s2`` (n,) scratch.
+    Returns ``(k, b_f, saturated, region)``. Only the SVD allocates (LAPACK's workspace)."""
     n = qd.shape[0]
     m = J.shape[0]
     b_f = 0.0
@@ -224,64 +228,60 @@ def vic_law(J, r_plus, drift, w, qd, qdd_o, k_r, b_r, sigma_thre, psi_code, qd_t
     if b_f > cap:
         b_f = cap
     br = b_f * b_r
-    if m == 0:
-        if use_box:
-            out, info = prioritised_saturation(np.zeros(n), qdd_o, lo, hi, blo, bhi)
-            return LawResult(out, np.zeros(0), np.zeros(0), b_f, info[0] < 1.0 or info[1] < 1.0, _R_O, info)
-        out, sat = _bound(qdd_o.copy(), a_max, use_amax)
-        return LawResult(out, np.zeros(0), np.zeros(0), b_f, sat, _R_O, _NO_SAT.copy())
-    U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    tol = max(m, n) * _EPS * s[0]
-    if tol < SIGMA_FLOOR:
-        tol = SIGMA_FLOOR
     k = 0
-    for i in range(s.shape[0]):
-        if s[i] > tol:
-            k += 1
-    sigma = s[:k].copy()
-    psi = np.empty(k)
-    for i in range(k):
-        x = sigma[i] / sigma_thre
-        if x > 1.0:
-            x = 1.0
-        psi[i] = x if psi_code == _PSI_LINEAR else x * x * (3.0 - 2.0 * x)
-    # rhs = k_r r_+ + c, c = drift + b_r w
-    # P̄ q̈_r = -V[(Ψ/σ)Uᵀ(k_r r_+ + c) + Ψ Vᵀ(b_r q̇)] (avoidance), N̄ q̈_o = q̈_o - VΨVᵀq̈_o (task)
-    coef_a = np.empty(k)
-    coef_t = np.empty(k)
-    for i in range(k):
-        ut = 0.0
-        for j in range(m):
-            ut += U[j, i] * (k_r * r_plus[j] + (drift[j] + br * w[j]))
-        va = 0.0
-        vo = 0.0
-        for j in range(n):
-            va += Vt[i, j] * (br * qd[j])
-            vo += Vt[i, j] * qdd_o[j]
-        coef_a[i] = (psi[i] / sigma[i]) * ut + psi[i] * va
-        coef_t[i] = psi[i] * vo
-    qdd_a = np.empty(n)
-    qdd_t = qdd_o.copy()
-    for j in range(n):
-        acc_a = 0.0
-        acc_t = 0.0
+    if m == 0:
+        for i in range(n):
+            qdd_a[i] = 0.0
+            qdd_t[i] = qdd_o[i]
+    else:
+        U, s, Vt = np.linalg.svd(J, full_matrices=False)
+        tol = max(m, n) * _EPS * s[0]
+        if tol < SIGMA_FLOOR:
+            tol = SIGMA_FLOOR
+        for i in range(s.shape[0]):
+            if s[i] > tol:
+                sigma[k] = s[i]
+                k += 1
         for i in range(k):
-            acc_a += Vt[i, j] * coef_a[i]
-            acc_t += Vt[i, j] * coef_t[i]
-        qdd_a[j] = -acc_a
-        qdd_t[j] -= acc_t
+            x = sigma[i] / sigma_thre
+            if x > 1.0:
+                x = 1.0
+            psi[i] = x if psi_code == _PSI_LINEAR else x * x * (3.0 - 2.0 * x)
+        # rhs = k_r r_+ + c, c = drift + b_r w
+        # P̄ q̈_r = -V[(Ψ/σ)Uᵀ(k_r r_+ + c) + Ψ Vᵀ(b_r q̇)] (avoidance), N̄ q̈_o = q̈_o - VΨVᵀq̈_o (task)
+        for i in range(k):
+            ut = 0.0
+            for j in range(m):
+                ut += U[j, i] * (k_r * r_plus[j] + (drift[j] + br * w[j]))
+            va = 0.0
+            vo = 0.0
+            for j in range(n):
+                va += Vt[i, j] * (br * qd[j])
+                vo += Vt[i, j] * qdd_o[j]
+            coef_a[i] = (psi[i] / sigma[i]) * ut + psi[i] * va
+            coef_t[i] = psi[i] * vo
+        for j in range(n):
+            acc_a = 0.0
+            acc_t = 0.0
+            for i in range(k):
+                acc_a += Vt[i, j] * coef_a[i]
+                acc_t += Vt[i, j] * coef_t[i]
+            qdd_a[j] = -acc_a
+            qdd_t[j] = qdd_o[j] - acc_t
     if use_box:
-        qdd, info = prioritised_saturation(qdd_a, qdd_t, lo, hi, blo, bhi)
+        prioritised_saturation_into(qdd, info, s1, s2, qdd_a, qdd_t, lo, hi, blo, bhi)
         sat = info[0] < 1.0 or info[1] < 1.0
     else:
-        qdd, sat = _bound(qdd_a + qdd_t, a_max, use_amax)
-        info = _NO_SAT.copy()
+        for i in range(n):
+            qdd[i] = qdd_a[i] + qdd_t[i]
+        sat = _bound_into(qdd, a_max, use_amax)
+        info[0], info[1], info[2], info[3] = 1.0, 1.0, -1.0, 0.0
     below = 0
     for i in range(k):
         if psi[i] < 1.0:
             below += 1
     region = _R_O if k == 0 else (_R_P if below == 0 else (_R_BO if below == k else _R_BP))
-    return LawResult(qdd, sigma, psi, b_f, sat, region, info)
+    return k, b_f, sat, region
 
 
 @njit(**_JIT)
@@ -303,26 +303,70 @@ def orientation_weight(r, J_r):
 
 @njit(**_JIT)
 def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta):
-    """qdd_o of the Cartesian impedance task (see app.control.tasks.CartesianImpedance); the
-    orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk)."""
+    """``(qdd_o, xd)`` of the Cartesian impedance task (see app.control.tasks.CartesianImpedance);
+    the orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk)."""
     n = qd.shape[0]
-    Jv = Jx6[:3]
-    xd = Jv @ qd
-    acc = xdd_ref - K_x * (x - x_ref) - B_x * (xd - xd_ref) - a_drift
-    Jt = np.empty((6, n))
-    rhs = np.empty(6)
+    qdd_o, xd = np.empty(n), np.empty(3)
+    cartesian_task_into(qdd_o, xd, np.empty((6, n)), np.empty((6, 6)), np.empty(6),
+                        Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta)
+    return qdd_o, xd
+
+
+@njit(**_JIT)
+def cartesian_task_into(qdd_o, xd, Jt, G, y, Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
+                        K_x, B_x, B_w, B_null, lam, beta):
+    """:func:`cartesian_task` into ``qdd_o`` (n,) and ``xd`` (3,); ``Jt`` (6, n), ``G`` (6, 6) and
+    ``y`` (6,) scratch. With the DLS inverse ``J⁺ = Jtᵀ G⁻¹``, ``G = Jt Jtᵀ + λ² I``:
+    ``J⁺ rhs + (I - J⁺ Jt)(-B_null q̇) = Jtᵀ G⁻¹ (rhs + B_null Jt q̇) - B_null q̇`` — one 6 x 6
+    Cholesky solve (G is SPD for λ > 0), no inverse and no n x n projector."""
+    n = qd.shape[0]
     for i in range(3):
-        rhs[i] = acc[i]
-        rhs[3 + i] = beta * (-B_w * omega[i] - alpha_drift[i])
+        v = 0.0
+        for k in range(n):
+            v += Jx6[i, k] * qd[k]
+        xd[i] = v
+    for i in range(3):
+        y[i] = xdd_ref[i] - K_x * (x[i] - x_ref[i]) - B_x * (xd[i] - xd_ref[i]) - a_drift[i]
+        y[3 + i] = beta * (-B_w * omega[i] - alpha_drift[i])
         for k in range(n):
             Jt[i, k] = Jx6[i, k]
             Jt[3 + i, k] = beta * Jx6[3 + i, k]
-    G = Jt @ Jt.T
     for i in range(6):
+        v = 0.0
+        for k in range(n):
+            v += Jt[i, k] * qd[k]
+        y[i] += B_null * v
+        for j in range(i + 1):
+            g = 0.0
+            for k in range(n):
+                g += Jt[i, k] * Jt[j, k]
+            G[i, j] = g
         G[i, i] += lam * lam
-    Jinv = Jt.T @ np.linalg.solve(G, np.eye(6))
-    N = np.eye(n) - Jinv @ Jt
-    return Jinv @ rhs + N @ (-B_null * qd), xd
+    for j in range(6):  # G = L Lᵀ, L in G's lower triangle
+        v = G[j, j]
+        for k in range(j):
+            v -= G[j, k] * G[j, k]
+        G[j, j] = np.sqrt(v)
+        for i in range(j + 1, 6):
+            v = G[i, j]
+            for k in range(j):
+                v -= G[i, k] * G[j, k]
+            G[i, j] = v / G[j, j]
+    for i in range(6):  # L u = y
+        v = y[i]
+        for k in range(i):
+            v -= G[i, k] * y[k]
+        y[i] = v / G[i, i]
+    for i in range(5, -1, -1):  # Lᵀ z = u
+        v = y[i]
+        for k in range(i + 1, 6):
+            v -= G[k, i] * y[k]
+        y[i] = v / G[i, i]
+    for k in range(n):
+        v = 0.0
+        for i in range(6):
+            v += Jt[i, k] * y[i]
+        qdd_o[k] = v - B_null * qd[k]
 
 
 @njit(**_JIT)
@@ -330,11 +374,17 @@ def ssm_margin(R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, d_c, ia, obs_idx
                T_r, uncertainty, band, iso_speed):
     """``(margin, scale, pair)`` of :func:`app.control.ssm.ssm_margin` (ISO/TS 15066 eq 1 per
     bone x link pair; ``iso_speed > 0``: that constant human speed instead of the measured one)."""
+    return ssm_margin_into(np.empty(cap_link.shape[0]), R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, d_c, ia,
+                           obs_idx, n_obs_pairs, qd, a_max, T_r, uncertainty, band, iso_speed)
+
+
+@njit(**_JIT)
+def ssm_margin_into(v_r, R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, d_c, ia, obs_idx, n_obs_pairs, qd, a_max,
+                    T_r, uncertainty, band, iso_speed):
+    """:func:`ssm_margin` with the per-capsule speeds in ``v_r`` (C,) scratch."""
     if n_obs_pairs == 0:
         return np.inf, 1.0, -1
-    C = cap_link.shape[0]
-    v_r = np.empty(C)
-    for c in range(C):
+    for c in range(cap_link.shape[0]):
         L = cap_link[c]
         best = 0.0
         for e in range(2):
@@ -375,55 +425,3 @@ def ssm_margin(R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, d_c, ia, obs_idx
     elif scale > 1.0:
         scale = 1.0
     return margin, scale, arg
-
-
-@njit(**_JIT)
-def fused_vic_tick(
-    H, J_in, dJ_in, q, qd,
-    p_tool, R_tool,
-    cap_link, cap_a, cap_b, cap_r, support,
-    obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
-    ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
-    q_min, q_max, dbar_C, dbar_self, dbar_J, phi_code, use_env, min_cd,
-    task_code, gains, q_ref, x_ref, xd_ref, xdd_ref,
-    k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax,
-    box_q_min, box_q_max, box_v_max, box_a_max, use_box,
-    use_ssm, ssm_T_r, ssm_unc, ssm_band, ssm_iso_speed,
-):
-    """One VIC tick in one call: link twists and tool state (app.robot._kernels), the risk space
-    (app.risk._kernels), the task's qdd_o, the joint-limit box, the law and SSM. Returns the
-    fields of :class:`FusedTick`. Nothing here re-states the maths."""
-    n = q.shape[0]
-    R, p, J, dJ, V, A = link_kernel(H, J_in, dJ_in, qd)
-    risk = risk_kernel(
-        cap_link, cap_a, cap_b, cap_r, R, p,
-        obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
-        ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
-        J, V, A, support, q, qd, q_min, q_max,
-        dbar_C, dbar_self, dbar_J, phi_code, use_env, min_cd,
-    )
-    tool = tool_kernel(R[n], p[n], p_tool, R_tool, J, V[n], A[n])
-    x, _, Jx, _, omega, a_drift, alpha_drift = tool
-    if task_code == TASK_JOINT:
-        qdd_o = -gains[0] * (q - q_ref) - gains[1] * qd
-        xd = Jx[:3] @ qd
-    else:
-        qdd_o, xd = cartesian_task(
-            Jx, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
-            gains[0], gains[1], gains[2], gains[3], gains[4], orientation_weight(risk.r, risk.J_r),
-        )
-    if use_box:
-        lo, hi, blo, bhi = acceleration_box(q, qd, dt, box_q_min, box_q_max, box_v_max, box_a_max)
-    else:
-        lo = hi = np.zeros(0)
-        blo = bhi = np.zeros(0, np.int64)
-    law = vic_law(
-        risk.J, risk.r_plus, risk.drift, risk.w, qd, qdd_o,
-        k_r, b_r, sigma_thre, psi_code, qd_thre, dt, a_max, use_amax, lo, hi, blo, bhi, use_box,
-    )
-    if use_ssm:
-        ssm = ssm_margin(R, p, V, cap_link, cap_a, cap_b, obs_va, obs_vb, risk.d_cart_m, ia, obs_idx, n_obs_pairs,
-                         qd, box_a_max, ssm_T_r, ssm_unc, ssm_band, ssm_iso_speed)
-    else:
-        ssm = (np.inf, 1.0, -1)
-    return law[0:] + (risk[0:], tool, qdd_o, xd, ssm)

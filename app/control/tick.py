@@ -11,12 +11,10 @@ tick: it answers with the safe hold (bounded braking, app.control.safety) and na
 
 from __future__ import annotations
 
-from dataclasses import fields
-
 import numpy as np
 
 from app.backend import Backend, require
-from app.control._kernels import FusedTick, fused_vic_tick
+from app.control.fused._kernels import FAULT_NONE, FAULT_STATE, FusedTick, FusedWorkspace, fused_vic_tick
 from app.control.impedance import ControlOutput, VirtualImpedance, saturation_of
 from app.control.limits import JointLimits, brake_command
 from app.control.ssm import ISO_HUMAN_SPEED_M_S, SSMParams, SSMState, ssm_margin
@@ -26,7 +24,6 @@ from app.control.trajectory import FixedPoint
 from app.control.safety import hold_command
 from app.errors import NonFiniteError
 from app.geometry.capsules import ObstacleCapsules
-from app.risk._kernels import RiskRows
 from app.risk.shaping import PHI_CODES, PSI_CODES
 from app.risk.space import MIN_CENTRE_DIST_M, RiskParams, RiskSpace, RiskState, check_state_finite
 from app.robot.model import ToolState
@@ -35,7 +32,12 @@ from app.robot.model import ToolState
 class TickResult:
     """What one tick produced: ``qdd_rad_s2`` and ``region`` always; ``out``, ``risk`` (None when
     the tick faulted before the risk space), ``task`` and ``tool`` are built on first access on
-    the fused path (the loop reads them only when it publishes a snapshot)."""
+    the fused path (the loop reads them only when it publishes a snapshot).
+
+    On the fused path they are read from the ControlTick's workspace, which the next tick
+    overwrites: read them before the next tick, or :meth:`detach` the result first (the loop
+    does, before handing a result to another thread). Reading a result the workspace has moved
+    past raises (it never shows another tick's numbers)."""
 
     __slots__ = ("qdd_rad_s2", "region", "ssm", "saturated", "_out", "_risk", "_task", "_tool", "_raw")
 
@@ -46,22 +48,40 @@ class TickResult:
         self.saturated = bool(out.saturated) if saturated is None else bool(saturated)  # the output bound cut it
         self._out, self._risk, self._task, self._tool, self._raw = out, risk, task, tool, raw
 
+    def detach(self) -> "TickResult":
+        """Keep this tick's numbers past the next tick (a copy of the workspace's two buffers)."""
+        raw = self._raw
+        if raw is not None:
+            f, ref, t_s, ws, serial = raw
+            self._check(ws, serial)
+            self._raw = (f, ref, t_s, ws.copy(), serial)
+        return self
+
+    @staticmethod
+    def _check(ws, serial):
+        if ws.serial != serial:
+            raise RuntimeError("this TickResult's workspace holds a later tick: detach() it before the next tick")
+
     def _build(self):
-        raw, self._raw = self._raw, None
+        raw = self._raw
         if raw is None:
             return
-        f, ref, t_s = raw  # f: FusedTick
-        self._risk = RiskState.of_rows(RiskRows._make(f.risk))
-        self._tool = ToolState(*f.tool)
+        f, ref, t_s, ws, serial = raw  # f: FusedTick
+        self._check(ws, serial)
+        v = ws.views()
+        m, k = f.m, f.k
+        self._risk = RiskState(
+            *(v[name][:m].copy() for name in _ROW_FIELDS), v["d_cart_m"].copy(), v["d_joint_rad"].copy(),
+            float(f.min_obstacle_distance_m), float(f.min_self_distance_m), v["closest_grad_d"].copy(),
+            float(f.closest_distance_m))
+        self._tool = ToolState(*(v[name].copy() for name in _TOOL_FIELDS))
         x = self._tool.x_m
         if ref is None:
-            ref, err = FixedPoint(x).at(t_s), 0.0
-        else:
-            e = x - ref.x_m
-            err = float(np.sqrt(e @ e))
-        self._task = TaskTerms(f.qdd_o, x, f.xd, ref, self._tool.J_x[:3], err)
-        self._out = ControlOutput(f.qdd, REGIONS[f.region], f.sigma, f.psi, f.b_f, f.saturated,
-                                  saturation=saturation_of(f.satinfo))
+            ref = FixedPoint(x).at(t_s)
+        self._task = TaskTerms(v["qdd_o"].copy(), x, v["xd"].copy(), ref, self._tool.J_x[:3], float(f.tracking_error_m))
+        self._out = ControlOutput(self.qdd_rad_s2, REGIONS[f.region], v["sigma"][:k].copy(), v["psi"][:k].copy(),
+                                  float(f.b_f), bool(f.saturated), saturation=saturation_of(v["satinfo"].copy()))
+        self._raw = None
 
     @property
     def fault(self) -> str | None:
@@ -72,14 +92,8 @@ class TickResult:
         """``(min obstacle distance, min self distance, ||r_+||, tracking error)`` without building
         the full objects (the loop calls this every tick for the report)."""
         if self._raw is not None:
-            f, ref, _ = self._raw
-            rk = f.risk
-            rp = rk[_RISK_R_PLUS]
-            err = 0.0
-            if ref is not None:
-                e = f.tool[_TOOL_X] - ref.x_m
-                err = float(np.sqrt(e @ e))
-            return float(rk[_RISK_MIN_OBS]), float(rk[_RISK_MIN_SELF]), float(np.sqrt(rp @ rp)), err
+            f = self._raw[0]
+            return f.min_obstacle_distance_m, f.min_self_distance_m, f.r_plus_norm, f.tracking_error_m
         risk = self._risk
         if risk is None:
             return float("nan"), float("nan"), float("nan"), float("nan")
@@ -139,6 +153,7 @@ class ControlTick:
             a_max = limits.a_max_rad_s2
         self.a_max = robot.a_max_rad_s2 if isinstance(a_max, str) else a_max
         self._checked_obstacles = None
+        self._fused_cache: dict = {}  # obstacle count -> (FusedWorkspace, fixed kernel arguments)
         if hasattr(controller, "a_max"):
             controller.a_max = self.a_max
         if hasattr(controller, "limits"):
@@ -154,12 +169,12 @@ class ControlTick:
 
     def __call__(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float, speed_scale: float = 1.0) -> TickResult:
         try:
-            check_state_finite(q, qd)
             if obstacles is not self._checked_obstacles:  # obstacle sets change at sensor rate, not per tick
                 obstacles.check_finite()
                 self._checked_obstacles = obstacles
-            if self.fused:
+            if self.fused:  # the kernel checks the state itself
                 return self._fused(q, qd, obstacles, t_s, dt_s, speed_scale)
+            check_state_finite(q, qd)
             kin = self.robot.kinematics(q, qd)
             risk = self.risk_space.evaluate(kin, obstacles, self.risk_params)
             compiled = self.backend is Backend.NUMBA
@@ -192,35 +207,59 @@ class ControlTick:
         return hold_command(qd, self.a_max, dt_s)
 
     def _fused(self, q, qd, obstacles: ObstacleCapsules, t_s: float, dt_s: float, speed_scale: float) -> TickResult:
-        robot, caps, rp, p = self.robot, self.robot.capsules, self.risk_params, self.controller.params
-        tab = self.risk_space.table(obstacles.count)
+        ws, static = self._fused_setup(obstacles.count)
         code, gains, q_ref, ref = self.task.kernel_args(t_s, speed_scale)
-        z3 = _Z3
-        use = self.a_max is not None
-        lim, ssm = self.limits, self.ssm
-        box = lim is not None
-        H, J, dJ = robot.pinocchio_terms(q, qd)
+        H, J, dJ = self.robot.pinocchio_terms(q, qd)
+        if ref is None:
+            x_ref = xd_ref = xdd_ref = _Z3
+        else:
+            x_ref, xd_ref, xdd_ref = ref.x_m, ref.xd_m_s, ref.xdd_m_s2
+        ws.serial += 1
         f = FusedTick._make(fused_vic_tick(
-            H, J, dJ, q, qd, robot.p_last_tool_m, robot.R_last_tool,
-            caps.link, caps.a_link_m, caps.b_link_m, caps.radius_m, self.risk_space._support,
+            ws.wf, ws.wi, H, J, dJ, q, qd,
             obstacles.a_m, obstacles.b_m, obstacles.radius_m,
             obstacles.va_m_s, obstacles.vb_m_s, obstacles.aa_m_s2, obstacles.ab_m_s2,
+            q if q_ref is None else q_ref, x_ref, xd_ref, xdd_ref, ref is not None, float(dt_s), *static,
+        ))
+        if f.fault != FAULT_NONE:
+            if f.fault == FAULT_STATE:
+                check_state_finite(q, qd)  # raises NonFiniteError with its message: the caller holds
+            return self._hold(q, qd, dt_s, "controller produced a non-finite acceleration")
+        return TickResult(ws.wf[ws.qdd_slice].copy(), region=REGIONS[f.region], raw=(f, ref, t_s, ws, ws.serial),
+                          ssm=SSMState(f.ssm_margin_m, f.ssm_scale, f.ssm_pair) if self.ssm is not None else None,
+                          saturated=f.saturated)
+
+    def _fused_setup(self, n_obstacles: int):
+        """The workspace and the kernel arguments fixed for this tick object and obstacle count
+        (built once: packing ~40 arguments per tick cost microseconds)."""
+        hit = self._fused_cache.get(n_obstacles)
+        if hit is not None:
+            return hit
+        robot, caps, rp, p = self.robot, self.robot.capsules, self.risk_params, self.controller.params
+        tab = self.risk_space.table(n_obstacles)
+        code, gains, _, _ = self.task.kernel_args(0.0, 1.0)
+        use = self.a_max is not None
+        lim = self.limits
+        box = lim is not None
+        static = (
+            robot.p_last_tool_m, robot.R_last_tool,
+            caps.link, caps.a_link_m, caps.b_link_m, caps.radius_m, self.risk_space._support,
             tab.ia, tab.ib, tab.link_a, tab.link_b, tab.obstacle_index, tab.n_obstacle_pairs, tab.movable,
             robot.q_min_rad, robot.q_max_rad, float(rp.dbar_C_m), float(rp.dbar_self_m), float(rp.dbar_J_rad),
             PHI_CODES[rp.phi], bool(rp.obstacle_velocity), MIN_CENTRE_DIST_M,
-            code, gains, q if q_ref is None else q_ref,
-            z3 if ref is None else ref.x_m, z3 if ref is None else ref.xd_m_s, z3 if ref is None else ref.xdd_m_s2,
-            float(p.k_r), float(p.b_r), float(p.sigma_thre), PSI_CODES[p.psi], float(p.qd_thre_rad_s), float(dt_s),
+            code, gains,
+            float(p.k_r), float(p.b_r), float(p.sigma_thre), PSI_CODES[p.psi], float(p.qd_thre_rad_s),
             self.a_max if use else _NO_LIMIT, use,
             lim.q_min_rad if box else _NO_LIMIT, lim.q_max_rad if box else _NO_LIMIT,
             lim.v_max_rad_s if box else _NO_LIMIT, lim.a_max_rad_s2 if box else _NO_LIMIT, box,
-            ssm is not None, *self._ssm_kernel_args,
-        ))
-        qdd = f.qdd
-        if not np.isfinite(qdd @ qdd):
-            return self._hold(q, qd, dt_s, "controller produced a non-finite acceleration")
-        return TickResult(qdd, region=REGIONS[f.region], raw=(f, ref, t_s),
-                          ssm=SSMState(*f.ssm) if ssm is not None else None, saturated=f.saturated)
+            self.ssm is not None, *self._ssm_kernel_args,
+        )
+        ws = FusedWorkspace(robot.n, int(caps.link.shape[0]), int(n_obstacles), int(tab.ia.shape[0]))
+        views = ws.views()
+        off = (views["qdd"].ctypes.data - ws.wf.ctypes.data) // ws.wf.itemsize
+        ws.qdd_slice = slice(off, off + robot.n)
+        self._fused_cache[n_obstacles] = hit = (ws, static)
+        return hit
 
 
 def _ssm_args(ssm: SSMParams) -> tuple:
@@ -229,11 +268,9 @@ def _ssm_args(ssm: SSMParams) -> tuple:
 
 
 _NO_SSM_ARGS = (0.0, 0.0, 1.0, 0.0)
-# fields the loop reads every tick from the fused tick's plain tuples, by name (no NamedTuple per tick)
-_RISK_R_PLUS = RiskRows._fields.index("r_plus")
-_RISK_MIN_OBS = RiskRows._fields.index("min_obstacle_distance_m")
-_RISK_MIN_SELF = RiskRows._fields.index("min_self_distance_m")
-_TOOL_X = [f.name for f in fields(ToolState)].index("x_m")
+# RiskState's per-row fields and ToolState's fields, as FusedWorkspace names them
+_ROW_FIELDS = ("pair", "kind", "r", "r_plus", "dphi", "J_r", "J", "drift", "w", "r_plus_dot", "x_robot_m", "x_other_m")
+_TOOL_FIELDS = ("tool_x", "tool_R", "tool_J", "tool_v", "tool_w", "tool_a", "tool_al")
 _NO_SSM = SSMState(float("inf"), 1.0, -1)
 _HOLD_SSM = SSMState(float("inf"), 0.0, -1)  # a fault holds the task too
 _Z3 = np.zeros(3)

@@ -6,12 +6,11 @@ drift and w (eqs 5-11 and the moving-obstacle terms), the joint-limit rows and p
 row order and conventions are those of the numpy implementation in ``space.py``, which stays
 the oracle: ``tests/test_risk_kernel.py`` checks that both agree to round-off.
 
-The kernel allocates its outputs fresh each tick (a handful of small arrays), so the RiskState
-built from them never aliases the next tick's buffers. It returns a :class:`RiskRows`; inside the
-fused tick that costs nothing, and the fused tick hands it back to Python as a plain tuple
-(``rows[0:]``: numba boxes a NamedTuple at about twice a tuple's cost) that the caller names with
-``RiskRows._make`` when it needs it. Codes and constants (PHI_CODES, KIND_*) are owned by the
-numpy modules and imported here.
+:func:`risk_kernel` allocates its outputs fresh (a handful of small arrays), so the RiskState
+built from them never aliases another call's buffers, and returns a :class:`RiskRows`. The fused
+tick (app.control._kernels) calls :func:`risk_rows_into` instead, which writes the same rows into
+the tick's preallocated workspace and allocates nothing. Codes and constants (PHI_CODES, KIND_*)
+are owned by the numpy modules and imported here.
 """
 
 from __future__ import annotations
@@ -72,18 +71,53 @@ def risk_kernel(
     q, qd, q_min, q_max,
     dbar_C, dbar_self, dbar_J, phi_code, use_env, min_centre_dist,
 ):
-    """:class:`RiskRows` (numba builds it; the fused tick passes ``rows[0:]``, a plain tuple, back
-    to Python)."""
+    """:class:`RiskRows` in fresh arrays (numba builds it; the fused tick writes the same rows into
+    its preallocated workspace with :func:`risk_rows_into` instead)."""
+    n = q.shape[0]
+    P = ia.shape[0]
+    M = P + 2 * n
+    N = cap_link.shape[0] + obs_r.shape[0]
+    P0, P1, Rad = np.empty((N, 3)), np.empty((N, 3)), np.empty(N)
+    d_c, d_j = np.empty(P), np.empty(2 * n)
+    pair, kind = np.empty(M, np.int64), np.empty(M, np.int64)
+    r, r_plus, dphi, drift, w, rpd = np.empty(M), np.empty(M), np.empty(M), np.empty(M), np.empty(M), np.empty(M)
+    J_r, J = np.empty((M, n)), np.empty((M, n))
+    x_r, x_o = np.empty((M, 3)), np.empty((M, 3))
+    grad = np.empty(n)
+    m, min_obs, min_self, best_d = risk_rows_into(
+        P0, P1, Rad, d_c, d_j, pair, kind, r, r_plus, dphi, J_r, J, drift, w, rpd, x_r, x_o, grad,
+        cap_link, cap_a, cap_b, cap_r, R_link, p_link,
+        obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
+        ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
+        JW, V, A, support, q, qd, q_min, q_max,
+        dbar_C, dbar_self, dbar_J, phi_code, use_env, min_centre_dist,
+    )
+    return RiskRows(m, pair[:m], kind[:m], r[:m], r_plus[:m], dphi[:m], J_r[:m], J[:m], drift[:m], w[:m], rpd[:m],
+                    x_r[:m], x_o[:m], d_c, d_j, min_obs, min_self, grad, best_d)
+
+
+@njit(**_JIT)
+def risk_rows_into(
+    P0, P1, Rad, d_c, d_j, pair, kind, r, r_plus, dphi, J_r, J, drift, w, rpd, x_r, x_o, grad,
+    cap_link, cap_a, cap_b, cap_r,
+    R_link, p_link,
+    obs_a, obs_b, obs_r, obs_va, obs_vb, obs_aa, obs_ab,
+    ia, ib, link_a, link_b, obs_idx, n_obs_pairs, movable,
+    JW, V, A, support,
+    q, qd, q_min, q_max,
+    dbar_C, dbar_self, dbar_J, phi_code, use_env, min_centre_dist,
+):
+    """The rows of :func:`risk_kernel` written into caller-owned arrays, allocating nothing:
+    ``P0, P1`` (C+K, 3) and ``Rad`` (C+K,) scratch; ``d_c`` (P,), ``d_j`` (2n,), ``grad`` (n,);
+    the per-row arrays sized for every pair active (M = P + 2n rows). Returns
+    ``(m, min_obstacle_distance_m, min_self_distance_m, closest_distance_m)``; rows ``[:m]`` hold
+    the active pairs."""
     C = cap_link.shape[0]
     K = obs_r.shape[0]
     L_robot = V.shape[0]  # links n+1 (index n+1 = obstacles: no motion from q)
     n = q.shape[0]
     P = ia.shape[0]
     # capsule end points, world frame (robot first, then obstacles)
-    N = C + K
-    P0 = np.empty((N, 3))
-    P1 = np.empty((N, 3))
-    Rad = np.empty(N)
     for c in range(C):
         L = cap_link[c]
         for i in range(3):
@@ -96,22 +130,8 @@ def risk_kernel(
             P1[C + k, i] = obs_b[k, i]
         Rad[C + k] = obs_r[k]
 
-    M = P + 2 * n
-    d_c = np.empty(P)
-    d_j = np.empty(2 * n)
-    pair = np.empty(M, np.int64)
-    kind = np.empty(M, np.int64)
-    r = np.empty(M)
-    r_plus = np.empty(M)
-    dphi = np.empty(M)
-    J_r = np.zeros((M, n))
-    J = np.zeros((M, n))
-    drift = np.empty(M)
-    w = np.empty(M)
-    rpd = np.empty(M)
-    x_r = np.full((M, 3), np.nan)
-    x_o = np.full((M, 3), np.nan)
-    grad = np.zeros(n)
+    for k in range(n):
+        grad[k] = 0.0
     min_obs = np.inf
     min_self = np.inf
     best = -1
@@ -228,6 +248,12 @@ def risk_kernel(
         r[m] = rr
         r_plus[m] = f
         dphi[m] = f1
+        for k in range(n):
+            J_r[m, k] = 0.0
+            J[m, k] = 0.0
+        for i in range(3):
+            x_r[m, i] = np.nan
+            x_o[m, i] = np.nan
         J_r[m, jj] = -sgn / dbar_J
         J[m, jj] = f1 * J_r[m, jj]
         drift[m] = f2 * r_dot * r_dot
@@ -241,5 +267,4 @@ def risk_kernel(
         w5 = bxx * bny - bxy * bnx
         for k in range(n):
             grad[k] = -(bnx * JW[0, k] + bny * JW[1, k] + bnz * JW[2, k] + w3 * JW[3, k] + w4 * JW[4, k] + w5 * JW[5, k]) * support[la, k]
-    return RiskRows(m, pair[:m], kind[:m], r[:m], r_plus[:m], dphi[:m], J_r[:m], J[:m], drift[:m], w[:m], rpd[:m],
-                    x_r[:m], x_o[:m], d_c, d_j, min_obs, min_self, grad, best_d)
+    return m, min_obs, min_self, best_d

@@ -324,6 +324,8 @@ class Engine:
         """Compile (or load from numba's cache) every kernel the loop uses, before real time
         starts: a first compile takes seconds and must not happen inside a 1 ms tick. Pure: no
         state changes."""
+        if self._last_res is not None:  # the probes reuse the tick's workspace: keep the newest result's numbers
+            self._last_res.detach()
         probe = ObstacleCapsules.spheres([[2.0, 0.0, 1.0]], 0.05)
         for obstacles in (self._obstacles, probe):
             res = self._tick(self.q, self.qd, obstacles, self.k * self.dt_s, self.dt_s)
@@ -549,6 +551,8 @@ class Engine:
         """The loop hands the tick it just ran over; the publisher thread (live) builds the dict."""
         state = (res, self.k, self.q, self.qd, self._stale_braking, self._obstacles)
         if self._publisher is not None:
+            if res is not None:
+                res.detach()  # the publisher's thread reads it while the loop runs the next ticks
             self._publisher.offer(*state)
         else:
             self._publish(*state)

@@ -1,0 +1,1 @@
+"""The fused compiled tick (app.control.fused._kernels)."""
