@@ -95,3 +95,47 @@ def test_the_fused_tick_allocates_a_fixed_few_arrays(robot):
         assert counts["far"][0] <= per_tick
     finally:
         _nrt_python.memsys_disable_stats()
+
+
+def test_closed_loop_tail_is_the_integrator_and_the_reports_numpy_measures():
+    """app.sim._kernels.closed_loop_tail against integrate + the numpy statements of
+    ReportAccumulator.add/add_safety, bit for bit, NaN included (np.max propagates it)."""
+    from app.sim._kernels import closed_loop_tail
+    from app.sim.report import ReportAccumulator
+
+    rng = np.random.default_rng(3)
+    n = 6
+    q_min, q_max = -np.ones(n), np.ones(n)
+    v_max, a_max = rng.uniform(1, 3, n), rng.uniform(5, 20, n)
+    fast, slow = ReportAccumulator(1e-3, v_max, a_max), ReportAccumulator(1e-3, v_max, a_max)
+    for trial in range(300):
+        q, qd, qdd = rng.uniform(-1.1, 1.1, n), rng.normal(0, 2, n), rng.normal(0, 20, n)
+        if trial % 50 == 7:
+            qdd[trial % n] = np.nan
+        q1, qd1 = integrate(q, qd, qdd, 1e-3, q_min, q_max)
+        f1, fd1, speed, accel, sr, ar = closed_loop_tail(q, qd, qdd, 1e-3, q_min, q_max, True, fast.inv_v_max,
+                                                         fast.inv_a_max)
+        np.testing.assert_array_equal(f1, q1)
+        np.testing.assert_array_equal(fd1, qd1)
+        np.testing.assert_array_equal([speed, accel, sr, ar], [np.sqrt(qd @ qd), np.max(np.abs(qdd)),
+                                                               np.max(np.abs(qd1) * fast.inv_v_max),
+                                                               np.max(np.abs(qdd) * fast.inv_a_max)])
+        summary = (rng.uniform(-0.1, 1), rng.uniform(0, 1), rng.uniform(0, 2), rng.uniform(0, 0.3))
+        slow.add(trial % 4, summary, qd, qdd, False)
+        slow.add_safety(qd1, qdd, summary[0], 0.4, rng.uniform(-0.1, 1), bool(trial % 3))
+    # the same sequence through the measured entry points gives the same report
+    rng = np.random.default_rng(3)
+    rng.uniform(1, 3, n), rng.uniform(5, 20, n)  # the limits drawn above
+    for trial in range(300):
+        q, qd, qdd = rng.uniform(-1.1, 1.1, n), rng.normal(0, 2, n), rng.normal(0, 20, n)
+        if trial % 50 == 7:
+            qdd[trial % n] = np.nan
+        _, _, speed, accel, sr, ar = closed_loop_tail(q, qd, qdd, 1e-3, q_min, q_max, True, fast.inv_v_max,
+                                                      fast.inv_a_max)
+        summary = (rng.uniform(-0.1, 1), rng.uniform(0, 1), rng.uniform(0, 2), rng.uniform(0, 0.3))
+        fast.add_measured(trial % 4, summary, speed, accel, False)
+        fast.add_safety_measured(sr, ar, summary[0], 0.4, rng.uniform(-0.1, 1), bool(trial % 3))
+    assert fast.report() == slow.report()
+    # without limits the ratios are 0 and the joints run free
+    _, _, _, _, sr, ar = closed_loop_tail(q, qd, qdd, 1e-3, np.zeros(0), np.zeros(0), False, np.zeros(0), np.zeros(0))
+    assert sr == ar == 0.0

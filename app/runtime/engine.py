@@ -44,6 +44,7 @@ from app.runtime.controllers import ControllerFactory
 from app.runtime.loop_stats import LoopStats, sleep_until
 from app.runtime.publisher import SNAPSHOT_HZ, Publisher, capsules_json, tick_fields
 from app.runtime.recording import FORMAT, Recorder
+from app.runtime.rt import tighten_timer_slack
 from app.runtime.state_buffer import RobotStateBuffer
 from app.runtime.workers import SkeletonWorker
 from app.sim.closed_loop import ClosedLoop
@@ -58,6 +59,11 @@ ACTIONS = ("start", "pause", "reset", "step")
 MAX_STEPS = 10_000  # per "step" command (the API answers 422 beyond)
 STEP_CHUNK = 50  # ticks advanced per loop iteration while stepping: the loop keeps answering commands
 STEP_WAIT_S = 60.0  # a step call waits at most this long for its ticks (10 000 take ~0.2 s live)
+#: refused while the drives are armed (they would move the real arm hard): these actions, a
+#: scenario, and a change of these parameters
+ARMED_REFUSED_ACTIONS = ("reset", "step")
+ARMED_REFUSED_PARAMS = ("task", "controller")
+DISARM_FIRST = "the drives are armed: disarm first (it would move the real arm)"
 
 
 @dataclass(frozen=True)
@@ -97,12 +103,14 @@ class Engine:
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # (frame, source label) from sources
         self._cmds: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done Event, result holder)
         self._steps_idle = threading.Event()  # set while no "step" command is being worked off
+        self._direct = threading.RLock()  # commands without a loop thread (headless)
         self._snapshot: dict = {}
         self._recorder: Recorder | None = None
         self._last_frame = None
         self.simulated_person = bool(self.config.scenario)
         self._last_recording: dict | None = None
         self._thread: threading.Thread | None = None
+        self.timer_slack = "not set (no real-time loop)"  # app.runtime.rt.tighten_timer_slack, in words
         self._stop = threading.Event()
         self.replaying = False  # replay feeds recorded frames; no scenario, no live inbox
         self._schedule = None  # FrameSchedule: a file's frames applied at the ticks of their stamps (headless)
@@ -169,8 +177,9 @@ class Engine:
         """Run ``fn()`` on the loop thread between two ticks and return its result (or raise its
         error). Without a running loop thread it runs at once."""
         if self._thread is None or not self._thread.is_alive():
-            result = fn()
-            self._publish(self._last_res)
+            with self._direct:  # no loop thread: commands from several threads still run one at a time
+                result = fn()
+                self._publish(self._last_res)
             return result
         done = threading.Event()
         box: dict = {}
@@ -185,6 +194,9 @@ class Engine:
         new = P.apply_changes(self.params, changes)  # validate in the caller: 4xx without touching the loop
 
         def apply():
+            moving = [k for k in ARMED_REFUSED_PARAMS if k in changes and changes[k] != self.params.get(k)]
+            if moving:
+                self._refuse_if_armed(", ".join(moving))
             self.params = P.apply_changes(self.params, changes)
             self._rebuild_controller()
             self._record("/params", {"changes": changes})
@@ -203,6 +215,8 @@ class Engine:
                 raise ParamError("steps", f"must be an integer in [1, {MAX_STEPS}], got {steps!r}")
 
         def apply():
+            if action in ARMED_REFUSED_ACTIONS:
+                self._refuse_if_armed(action)
             self._command(action, steps)
             return {"running": self.running, "tick": self.k, "stepping": self._steps_left}
 
@@ -221,6 +235,7 @@ class Engine:
             raise ParamError("name", f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
 
         def apply():
+            self._refuse_if_armed(f"scenario {name}")
             self._command("scenario", name)
             return {"scenario": name}
 
@@ -253,6 +268,7 @@ class Engine:
             raise ParamError("q_rad", "outside the joint limits: move the arm inside its limits before arming")
 
         def apply():
+            self._end_steps()  # steps run faster than real time: none survives the drives' sync
             self.q = q.copy()
             self.qd = np.zeros(self.robot.n)
             self._record("/commands", {"action": "sync", "arg": q.tolist()})
@@ -260,6 +276,21 @@ class Engine:
             return {"tick": self.k, "q": self.q.tolist()}
 
         return self.submit(apply)
+
+    @property
+    def armed(self) -> bool:
+        """The drives' armed flag (raised by their arming path through ``state_out``)."""
+        return self.state_out.armed
+
+    def _refuse_if_armed(self, what: str) -> None:
+        """On the loop thread, between two ticks: the arming's flag and its sync are ordered with
+        every command, so nothing issued around the arming instant slips through."""
+        if self.state_out.armed:
+            raise RiskspaceError(f"{what}: {DISARM_FIRST}")
+
+    def _end_steps(self) -> None:
+        self._steps_left = 0
+        self._steps_idle.set()
 
     @property
     def loop_alive(self) -> bool:
@@ -368,6 +399,8 @@ class Engine:
                 progress.update(1)
 
     def _loop(self):
+        if self.config.realtime:
+            self.timer_slack = tighten_timer_slack()  # this thread's sleeps end on time (app.runtime.rt)
         period = self.dt_s
         next_t = time.perf_counter()
         while not self._stop.is_set():
@@ -387,6 +420,8 @@ class Engine:
                 self._loop_stats.add(0.0, t1 - t0, period)
 
     def _drain_commands(self):
+        if self._cmds.empty():  # the usual tick: no command, no exception raised and caught
+            return
         while True:
             try:
                 fn, done, box = self._cmds.get_nowait()
@@ -431,6 +466,9 @@ class Engine:
         if self.running:
             self._advance()
         elif self._steps_left > 0:
+            if self.state_out.armed:  # armed mid-way: the remaining steps are dropped
+                self._end_steps()
+                return
             n = min(self._steps_left, STEP_CHUNK)
             self._steps_left -= n
             for _ in range(n):
@@ -576,7 +614,7 @@ class Engine:
             "scenario": self.scenario_name,
             "q": q.tolist(),
             "qd": qd.tolist(),
-            "loop": self._loop_stats.summary(self.config.rate_hz, self.config.realtime),
+            "loop": {**self._loop_stats.summary(self.config.rate_hz, self.config.realtime), "timer_slack": self.timer_slack},
             "skeleton": {
                 "source": self.config.source,
                 "frame_age_s": None if self._last_frame_tick is None else (k - self._last_frame_tick) * self.dt_s,
@@ -594,4 +632,4 @@ class Engine:
         self._snapshot = snap
 
 
-__all__ = ["Engine", "EngineConfig", "ACTIONS", "REGIONS"]
+__all__ = ["Engine", "EngineConfig", "ACTIONS", "ARMED_REFUSED_ACTIONS", "ARMED_REFUSED_PARAMS", "REGIONS"]

@@ -49,3 +49,21 @@ def demote_current_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError, PermissionError):
         pass
+
+
+PR_SET_TIMERSLACK = 29  # linux/prctl.h
+
+
+def tighten_timer_slack() -> str:
+    """This thread's timer slack to 1 ns (Linux ``prctl(PR_SET_TIMERSLACK)``, allowed without
+    privileges): a normal thread's sleeps may end up to 50 us late by default, which is jitter the
+    loop need not have (SCHED_FIFO threads have no slack anyway). Says in words what it got."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) != 0:
+            return f"timer slack not changed (prctl: errno {ctypes.get_errno()})"
+        return "timer slack 1 ns"
+    except (OSError, AttributeError):
+        return "timer slack not changed (not Linux)"

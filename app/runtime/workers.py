@@ -35,6 +35,11 @@ class SkeletonWorker:
         self._inbox.put((_SIM, (scenario, t_s, robot_points)))
 
     def results(self):
+        if self._out.empty():  # the usual tick: nothing new, no generator, no exception
+            return ()
+        return self._drain()
+
+    def _drain(self):
         while True:
             try:
                 yield self._out.get_nowait()

@@ -31,6 +31,34 @@ def integrate_step(q, qd, qdd, dt, q_min, q_max, limits):
     return q_next, qd_next
 
 
+@njit(cache=True, nogil=True)
+def closed_loop_tail(q, qd, qdd, dt, q_min, q_max, limits, inv_v, inv_a):
+    """The closed loop's step after the controller (app.sim.closed_loop), in one call:
+    :func:`integrate_step`, and the run report's per-tick measures of the command
+    (app.sim.report.ReportAccumulator): ``|q̇|`` (before the step), ``max|q̈_i|``,
+    ``max|q̇⁺_i| / q̇_max,i`` and ``max|q̈_i| / q̈_max,i`` (0 where ``inv_v``/``inv_a`` are empty).
+    The same floating-point operations as the numpy statements there, so the report is unchanged."""
+    q_next, qd_next = integrate_step(q, qd, qdd, dt, q_min, q_max, limits)
+    n = q.shape[0]
+    speed = np.sqrt(np.dot(qd, qd))
+    accel = 0.0
+    speed_ratio = 0.0
+    accel_ratio = 0.0
+    for i in range(n):  # maxima as np.max takes them: a NaN anywhere makes the maximum NaN
+        a = abs(qdd[i])
+        if a > accel or a != a:
+            accel = a if accel == accel else accel
+        if inv_a.shape[0] == n:
+            r = a * inv_a[i]
+            if (r > accel_ratio or i == 0 or r != r) and accel_ratio == accel_ratio:
+                accel_ratio = r
+        if inv_v.shape[0] == n:
+            r = abs(qd_next[i]) * inv_v[i]
+            if (r > speed_ratio or i == 0 or r != r) and speed_ratio == speed_ratio:
+                speed_ratio = r
+    return q_next, qd_next, speed, accel, speed_ratio, accel_ratio
+
+
 @njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
 def min_distance_kernel(ua, ub, ur, pa, pb, pr, cap, out):
     """out[u] = min(cap, min over p of the surface distance of capsule u to capsule p), with a

@@ -59,8 +59,8 @@ class ReportAccumulator:
 
     def __init__(self, dt_s: float, v_max=None, a_max=None):
         self.dt_s = dt_s
-        self._inv_v = None if v_max is None else 1.0 / np.asarray(v_max, float)
-        self._inv_a = None if a_max is None else 1.0 / np.asarray(a_max, float)
+        self.inv_v_max = None if v_max is None else 1.0 / np.asarray(v_max, float)
+        self.inv_a_max = None if a_max is None else 1.0 / np.asarray(a_max, float)
         self.reset()
 
     def reset(self):
@@ -87,14 +87,18 @@ class ReportAccumulator:
     def add_safety(self, qd_next: np.ndarray, qdd: np.ndarray, d_obs: float, dbar_C_m: float,
                    ssm_margin_m: float, saturated: bool):
         """The per-tick safety terms: the commanded state against the limits, clearance, SSM."""
-        if self._inv_v is not None:
-            r = float(np.max(np.abs(qd_next) * self._inv_v))
-            if r > self.max_speed_ratio:
-                self.max_speed_ratio = r
-        if self._inv_a is not None:
-            r = float(np.max(np.abs(qdd) * self._inv_a))
-            if r > self.max_accel_ratio:
-                self.max_accel_ratio = r
+        sr = float(np.max(np.abs(qd_next) * self.inv_v_max)) if self.inv_v_max is not None else 0.0
+        ar = float(np.max(np.abs(qdd) * self.inv_a_max)) if self.inv_a_max is not None else 0.0
+        self.add_safety_measured(sr, ar, d_obs, dbar_C_m, ssm_margin_m, saturated)
+
+    def add_safety_measured(self, speed_ratio: float, accel_ratio: float, d_obs: float, dbar_C_m: float,
+                            ssm_margin_m: float, saturated: bool):
+        """:meth:`add_safety` with ``max|q̇⁺_i|/q̇_max,i`` and ``max|q̈_i|/q̈_max,i`` already taken
+        (app.sim._kernels.closed_loop_tail takes them with the integration step)."""
+        if speed_ratio > self.max_speed_ratio:
+            self.max_speed_ratio = speed_ratio
+        if accel_ratio > self.max_accel_ratio:
+            self.max_accel_ratio = accel_ratio
         if d_obs < 0.5 * dbar_C_m:
             self.below_half_dbar_ticks += 1
         if ssm_margin_m < 0.0:
@@ -105,6 +109,12 @@ class ReportAccumulator:
             self.saturated_ticks += 1
 
     def add(self, region_index: int, summary: tuple, qd: np.ndarray, qdd: np.ndarray, fault: bool = False):
+        s = float(np.sqrt(qd @ qd))
+        a = float(np.max(np.abs(qdd))) if qdd.size else 0.0
+        self.add_measured(region_index, summary, s, a, fault)
+
+    def add_measured(self, region_index: int, summary: tuple, speed: float, accel: float, fault: bool = False):
+        """:meth:`add` with ``|q̇|`` and ``max|q̈_i|`` already taken (closed_loop_tail)."""
         d_obs, d_self, rn, err = summary
         self.ticks += 1
         if fault:
@@ -125,12 +135,10 @@ class ReportAccumulator:
             self._err_n += 1
             if err > self.max_tracking_error_m:
                 self.max_tracking_error_m = err
-        s = float(np.sqrt(qd @ qd))
-        if s > self.max_joint_speed:
-            self.max_joint_speed = s
-        a = float(np.max(np.abs(qdd))) if qdd.size else 0.0
-        if a > self.max_joint_accel:
-            self.max_joint_accel = a
+        if speed > self.max_joint_speed:
+            self.max_joint_speed = speed
+        if accel > self.max_joint_accel:
+            self.max_joint_accel = accel
 
     def report(self, rejected_frames: int = 0) -> dict:
         def fin(x):
