@@ -108,6 +108,7 @@ class McdcHardware:
         self.lines: list[Line] = []
         self.axes: list[Axis] = []
         self.notes: list[str] = []
+        self._engine = None  # the engine armed by on_activate: on_deactivate lowers its guard
 
     def _open_port(self, port: str, baud: int):
         return open_port(port, baud, xonxoff=self.config.stream.xonxoff)
@@ -142,6 +143,8 @@ class McdcHardware:
         self._measure_inside_limits()
         st1 = self._check_loop_runs(engine, st0, t0)
         q_sync = self._measured_pose(st1)
+        self._engine = engine
+        _engine_armed(engine, True)  # from here the engine refuses reset/step/scenario/task/controller
         try:  # the simulated arm jumps to the real one (at rest), not the other way round
             engine.sync_to(q_sync)
         except ParamError as exc:
@@ -356,8 +359,11 @@ class McdcHardware:
         self._open_lines(max(STOP_TIMEOUT_S, self.config.stream.answer_timeout_s), strict=False)
 
     def on_deactivate(self, cause: StopCause, timeline: list) -> dict:
-        """The safe stop: V0 to every axis at once, rest, DI. Returns the per-joint report."""
-        return safe_stop(self, cause, timeline)
+        """The safe stop: V0 to every axis at once, rest, DI. Returns the per-joint report. Then
+        the engine's armed guard comes down (it stays up if the stop itself failed)."""
+        report = safe_stop(self, cause, timeline)
+        _engine_armed(getattr(self, "_engine", None), False)
+        return report
 
     def close(self):
         for ln in self.lines:
@@ -369,6 +375,15 @@ class McdcHardware:
 
 def _joint(a: Axis | None) -> str | None:
     return None if a is None else a.cfg.joint
+
+
+def _engine_armed(engine, armed: bool) -> None:
+    """The engine's armed guard (app.runtime.state_buffer: the flag the loop's command handling
+    reads), for both the in-process and the out-of-process engine; engines without one (test
+    fakes) have nothing to guard."""
+    buf = getattr(engine, "state_out", None)
+    if buf is not None and hasattr(buf, "set_armed"):
+        buf.set_armed(armed)
 
 
 def _robot_state(engine) -> dict:
