@@ -4,9 +4,14 @@
     inbox + commands ──(between ticks)──▶ human model ──▶ ClosedLoop (app.sim.closed_loop: tick,
         bounded command, integrator, report) ──▶ RobotStateBuffer, recorder queue, Publisher
 
+* app.runtime.engine_config — :class:`EngineConfig` (re-exported here);
+* app.runtime.frame_intake — how skeleton frames reach the loop (a part of the Engine);
+* app.runtime.engine_recording — recording commands; app.runtime.engine_snapshot — the snapshot;
 * app.runtime.controllers — the tick built from the parameters (rebuilt only where they changed);
 * app.sim.closed_loop — the pure step (shared with the paper's simulations);
-* app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live);
+* app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live), and
+  the drives' armed flag: while it is up the loop refuses reset, step, scenario, task and
+  controller, between two ticks, so nothing slips through around the arming instant;
 * app.runtime.workers — the human model beside the loop;
 * app.runtime.publisher — the ~30 Hz snapshot of one tick; app.runtime.contracts its records;
 * app.runtime.loop_stats — jitter, compute time, overruns.
@@ -30,7 +35,6 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,17 +45,20 @@ from app.geometry.capsules import ObstacleCapsules
 from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.runtime.controllers import ControllerFactory
+from app.runtime.engine_config import EngineConfig
+from app.runtime.engine_recording import RecordingControl
+from app.runtime.engine_snapshot import SnapshotSource
+from app.runtime.frame_intake import FrameIntake
 from app.runtime.loop_stats import LoopStats, sleep_until
-from app.runtime.publisher import SNAPSHOT_HZ, Publisher, capsules_json, tick_fields
-from app.runtime.recording import FORMAT, Recorder
+from app.runtime.publisher import SNAPSHOT_HZ, Publisher
+from app.runtime.recording import Recorder
 from app.runtime.rt import tighten_timer_slack
 from app.runtime.state_buffer import RobotStateBuffer
 from app.runtime.workers import SkeletonWorker
 from app.sim.closed_loop import ClosedLoop
 from app.sim.integrator import integrate
 from app.sim.report import ReportAccumulator
-from app.skeleton.format import FrameError, RejectCounter
-from app.skeleton.human_model import HumanModel
+from app.skeleton.format import RejectCounter
 
 STATE_RECORD_HZ = 100.0
 SKELETON_HZ = 30.0
@@ -66,30 +73,11 @@ ARMED_REFUSED_PARAMS = ("task", "controller")
 DISARM_FIRST = "the drives are armed: disarm first (it would move the real arm)"
 
 
-@dataclass(frozen=True)
-class EngineConfig:
-    rate_hz: float = 1000.0
-    realtime: bool = True
-    seed: int = 0
-    scenario: str | None = "exp2"  # simulated person, or None for a live source
-    source: str = "sim:exp2"  # description only (the CLI spec)
-    stale_after_s: float = 0.2
-    T_robot_camera: tuple | None = None  # 4x4 robot <- camera, as nested tuples
-    autostart: bool = True
-    noise_m: float = 0.0  # simulated sensor: Gaussian joint noise [m]
-    latency_s: float = 0.0  # simulated sensor: the frame at t shows the pose at t - latency
-    #: tighter joint limits (q_min, q_max, v_max, a_max tuples, NaN = the DH file's), e.g. the
-    #: drives file's: the engine enforces the tighter of these and the DH file's
-    joint_limits: tuple | None = None
+class Engine(FrameIntake, RecordingControl, SnapshotSource):
+    """The loop and its commands: run state (running, stepping, reset, scenario), parameters, the
+    drives' sync and armed guard, ticks live or headless. How frames come in, recording and the
+    snapshot are its parts' (app.runtime.frame_intake, engine_recording, engine_snapshot)."""
 
-    def __post_init__(self):
-        if not (isinstance(self.rate_hz, (int, float)) and 10.0 <= self.rate_hz <= 50_000.0):
-            raise ParamError("rate_hz", f"must be in [10, 50000] Hz, got {self.rate_hz!r}")
-        if not (0.01 <= self.stale_after_s <= 10.0):
-            raise ParamError("stale_after_s", f"must be in [0.01, 10] s, got {self.stale_after_s!r}")
-
-
-class Engine:
     def __init__(self, config: EngineConfig | None = None, params: dict | None = None, robot: RobotModel | None = None):
         self.config = config or EngineConfig()
         self.robot = robot or RobotModel()
@@ -131,15 +119,7 @@ class Engine:
             self._load_scenario(self.config.scenario)
         self.running = self.config.autostart
         self._publish(None)
-
     # ------------------------------------------------------------------ construction helpers
-    def _build_human_model(self):
-        T = None if self.config.T_robot_camera is None else np.asarray(self.config.T_robot_camera, float)
-        self.human = HumanModel(T_robot_camera=T, stale_after_s=self.config.stale_after_s)
-        self._obstacles = ObstacleCapsules.empty()
-        if getattr(self, "_worker", None) is not None:
-            self._worker.human = self.human
-
     def _reset_state(self):
         self.k = 0
         self.q = self._home.copy()
@@ -158,11 +138,9 @@ class Engine:
         self._schedule_i = 0
         self._steps_left = 0
         self._steps_idle.set()
-
     def _rebuild_controller(self):
         self._tick = self._factory.tick_for(self.params)
         self._closed_loop = ClosedLoop(self._tick, self.dt_s, self.limits.q_min_rad, self.limits.q_max_rad, self.report_acc)
-
     def _load_scenario(self, name: str):
         from app.sim.scenarios import SCENARIOS
 
@@ -171,7 +149,6 @@ class Engine:
         self._scenario = SCENARIOS[name](seed=self.config.seed, noise_m=self.config.noise_m, latency_s=self.config.latency_s)
         self.scenario_name = name
         self.simulated_person = True
-
     # ------------------------------------------------------------------ thread-safe interface
     def submit(self, fn, timeout_s: float = 2.0):
         """Run ``fn()`` on the loop thread between two ticks and return its result (or raise its
@@ -189,7 +166,6 @@ class Engine:
         if "error" in box:
             raise box["error"]
         return box.get("result")
-
     def set_params(self, changes: dict) -> dict:
         new = P.apply_changes(self.params, changes)  # validate in the caller: 4xx without touching the loop
 
@@ -204,7 +180,6 @@ class Engine:
 
         self.submit(apply)
         return new
-
     def run_action(self, action: str, steps: int | None = None) -> dict:
         if action not in ACTIONS:
             raise ParamError("action", f"must be one of {', '.join(ACTIONS)}, got {action!r}")
@@ -227,7 +202,6 @@ class Engine:
             self._steps_idle.wait(STEP_WAIT_S)
             out = {"running": self.running, "tick": self.k, "stepping": self._steps_left}
         return out
-
     def load_scenario(self, name: str) -> dict:
         from app.sim.scenarios import SCENARIOS
 
@@ -240,24 +214,17 @@ class Engine:
             return {"scenario": name}
 
         return self.submit(apply)
-
     def set_schedule(self, schedule) -> None:
         """Headless runs: apply ``schedule``'s frames at their ticks (app.runtime.schedule), so
         the run is a function of the file, never of the machine's load."""
         self._schedule, self._schedule_i = schedule, 0
         self.simulated_person = False
-
     def push_frame(self, frame, source: str = "api") -> None:
         """Called by sources (any thread): the frame is applied at the next tick."""
         self._inbox.put((frame, source))
-
-    def snapshot(self) -> dict:
-        return self._snapshot
-
     def robot_state(self) -> dict:
         """The newest (tick, t_s, q, qd, stale_braking), at any rate, without waiting on the loop."""
         return self.state_out.read()
-
     def sync_to(self, q_rad) -> dict:
         """Put the simulated arm at ``q_rad`` at rest (arming real drives: no jump). The joint
         vector must be finite and inside the limits."""
@@ -276,79 +243,28 @@ class Engine:
             return {"tick": self.k, "q": self.q.tolist()}
 
         return self.submit(apply)
-
     @property
     def armed(self) -> bool:
         """The drives' armed flag (raised by their arming path through ``state_out``)."""
         return self.state_out.armed
-
     def _refuse_if_armed(self, what: str) -> None:
         """On the loop thread, between two ticks: the arming's flag and its sync are ordered with
         every command, so nothing issued around the arming instant slips through."""
         if self.state_out.armed:
             raise RiskspaceError(f"{what}: {DISARM_FIRST}")
-
     def _end_steps(self) -> None:
         self._steps_left = 0
         self._steps_idle.set()
-
     @property
     def loop_alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
-
     def report(self) -> dict:
         return self.report_acc.report(self.rejects.total)
-
     def last_tick_summary(self) -> tuple[float, float, float, float] | None:
         """``(min obstacle distance [m], min self distance [m], ||r_+||, tracking error [m])`` of
         the newest tick (None before the first, or while braking on stale tracking). Headless
         readers (evaluate) sample it between ``run_ticks`` calls."""
         return None if self._last_res is None else self._last_res.summary()
-
-    # recording
-    def start_recording(self, path) -> dict:
-        def apply():
-            if self._recorder is not None and self._recorder.active:
-                raise RiskspaceError(f"already recording to {self._recorder.path}")
-            try:
-                rec = Recorder(path)
-            except OSError as exc:
-                raise RiskspaceError(f"cannot record to {path}: {exc}") from exc
-            self._recorder = rec
-            rec.put("/meta", self.k, self.k * self.dt_s, self._meta())
-            # start the person's filter fresh (its history is not in the file), and re-apply the
-            # newest frame at once so the person never vanishes from the controller's view
-            self._build_human_model()
-            self._record("/commands", {"action": "human_reset", "arg": None})
-            if self._last_frame is not None:
-                self._apply_frame(*self._last_frame)
-            return rec.status()
-
-        return self.submit(apply)
-
-    def stop_recording(self) -> dict:
-        def apply():
-            rec = self._recorder
-            if rec is None:
-                raise RiskspaceError("not recording")
-            rec.put("/report", self.k, self.k * self.dt_s, {"report": self.report()})
-            self._recorder = None
-            return rec
-
-        rec = self.submit(apply)
-        rec.close()
-        self._last_recording = rec.status()
-        return self._last_recording
-
-    def recording_status(self) -> dict:
-        rec = self._recorder
-        if rec is not None:
-            st = rec.status()
-            if rec.error:  # the writer gave up (disk full...): drop it, keep the reason
-                self._recorder = None
-                self._last_recording = st
-            return st
-        return self._last_recording or {"active": False}
 
     # ------------------------------------------------------------------ loop
     def warmup(self) -> None:
@@ -364,7 +280,6 @@ class Engine:
             res.summary()
             _ = res.out, res.risk
         self.robot.kinematics(self.q, self.qd)
-
     def start(self):
         if self._thread is not None:
             return
@@ -377,7 +292,6 @@ class Engine:
             self._publisher.start()
         self._thread = threading.Thread(target=self._loop, name="control-loop", daemon=True)
         self._thread.start()
-
     def stop(self):
         self._stop.set()
         if self._thread is not None:
@@ -389,7 +303,6 @@ class Engine:
         self._worker = self._publisher = None
         if self._recorder is not None:
             self.stop_recording()
-
     def run_ticks(self, n: int, progress=None):
         """Headless: run n ticks now, as fast as possible (record, replay, tests)."""
         for _ in range(n):
@@ -397,7 +310,6 @@ class Engine:
             self._step()
             if progress is not None:
                 progress.update(1)
-
     def _loop(self):
         if self.config.realtime:
             self.timer_slack = tighten_timer_slack()  # this thread's sleeps end on time (app.runtime.rt)
@@ -418,7 +330,6 @@ class Engine:
                     next_t = time.perf_counter()
             else:
                 self._loop_stats.add(0.0, t1 - t0, period)
-
     def _drain_commands(self):
         if self._cmds.empty():  # the usual tick: no command, no exception raised and caught
             return
@@ -433,7 +344,6 @@ class Engine:
             except Exception as exc:  # noqa: BLE001  (handed back to the caller's thread)
                 box["error"] = exc
             done.set()
-
     def _command(self, action, arg):
         """Run-state commands (recorded: they change the trajectory)."""
         if action == "start":
@@ -460,7 +370,6 @@ class Engine:
             self._reset_state()
             self._build_human_model()
         self._record("/commands", {"action": action, "arg": arg})
-
     def _step(self):
         self._iter += 1
         if self.running:
@@ -480,7 +389,6 @@ class Engine:
             self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
             if self._iter % max(1, int(round(1.0 / (SNAPSHOT_HZ * self.dt_s)))) == 0:
                 self._publish(self._last_res)
-
     def _advance(self):
         """One control tick at t = k dt."""
         k, dt = self.k, self.dt_s
@@ -504,132 +412,5 @@ class Engine:
         if k % max(1, int(round(1.0 / (SNAPSHOT_HZ * dt)))) == 0:
             self._request_publish(res)
 
-    def _is_stale(self, k: int) -> bool:
-        last = self._last_frame_tick
-        return last is None or (k - last) * self.dt_s > self.config.stale_after_s
 
-    def _take_frames(self, t: float):
-        """Skeleton frames reach the controller here, at a tick that is recorded.
-
-        Live (a worker thread exists): the worker already ran the human model on the frame; the
-        loop only adopts its result. Headless and replay: the human model runs here, in the loop.
-        Either way the obstacles are a function of the frame sequence, so replay matches."""
-        if self.replaying:
-            return
-        want_sim = self._scenario is not None and self.k % self._sim_period == 0
-        if self._worker is not None:  # the simulated person's next frame is asked for after the tick
-            for frame, source, obstacles in self._worker.results():
-                self._adopt(frame, source, obstacles)
-            return
-        if want_sim:
-            self._apply_frame(self._scenario.frame_at(t, self._robot_points()), "sim")
-        if self._schedule is not None:
-            self._schedule_i, due = self._schedule.due(self._schedule_i, self.k)
-            for frame in due:
-                self._apply_frame(frame, self._schedule.source)
-        while True:
-            try:
-                frame, src = self._inbox.get_nowait()
-            except queue.Empty:
-                break
-            self._apply_frame(frame, src)
-
-    def apply_recorded_frame(self, frame, source: str):
-        """Replay: apply a recorded frame at the current tick (as the live run did)."""
-        self._apply_frame(frame, source)
-
-    def _apply_frame(self, frame, source: str):
-        try:
-            obstacles = self.human.update(frame, self.k * self.dt_s)
-        except FrameError as exc:  # e.g. a camera-frame skeleton without extrinsics: counted, not fatal
-            self.rejects.reject(exc)
-            return
-        self._adopt(frame, source, obstacles)
-
-    def _adopt(self, frame, source: str, obstacles):
-        self._obstacles = obstacles
-        self._last_frame = (frame, source)
-        self._frames_applied += 1
-        self._last_frame_tick = self.k
-        if self._recorder is not None:  # the frame's JSON only when something records it
-            self._record("/skeleton", {"source": source, "frame": frame.to_json()})
-
-    def _robot_points(self) -> np.ndarray:
-        kin = self.robot.kinematics(self.q, self.qd)
-        a, b = self.robot.capsules_world(kin)
-        return np.vstack([b[-1], a[-1], a[-2]])  # tool tip, wrist, elbow
-
-    def _record(self, channel: str, payload: dict):
-        if self._recorder is not None:
-            self._recorder.put(channel, self.k, self.k * self.dt_s, payload)
-
-    def _meta(self) -> dict:
-        return {
-            "format": FORMAT,
-            "robot": self.robot.dh.name,
-            "rate_hz": self.config.rate_hz,
-            "dt_s": self.dt_s,
-            "seed": self.config.seed,
-            "scenario": self.scenario_name,
-            "source": self.config.source,
-            "stale_after_s": self.config.stale_after_s,
-            "T_robot_camera": self.config.T_robot_camera,
-            "params": dict(self.params),
-            "tick": self.k,
-            "q": self.q.tolist(),
-            "qd": self.qd.tolist(),
-            "task_phase_s": self.task_phase_s,
-            "ssm_scale": self._ssm_scale,
-            "joint_limits": self.limits.to_json(),
-            "running": self.running,
-        }
-
-    # ------------------------------------------------------------------ snapshot
-    def _request_publish(self, res):
-        """The loop hands the tick it just ran over; the publisher thread (live) builds the dict."""
-        state = (res, self.k, self.q, self.qd, self._stale_braking, self._obstacles)
-        if self._publisher is not None:
-            if res is not None:
-                res.detach()  # the publisher's thread reads it while the loop runs the next ticks
-            self._publisher.offer(*state)
-        else:
-            self._publish(*state)
-
-    def _publish(self, res, k=None, q=None, qd=None, stale_braking=None, obstacles=None):
-        """Store the snapshot of one tick (by default the newest); every field from that tick."""
-        k = self.k if k is None else k
-        q = self.q if q is None else q
-        qd = self.qd if qd is None else qd
-        stale_braking = self._stale_braking if stale_braking is None else stale_braking
-        obstacles = self._obstacles if obstacles is None else obstacles
-        t = k * self.dt_s
-        status = self.human.status(t)
-        snap = {
-            "t_s": t,
-            "tick": k,
-            "running": self.running,
-            "stepping": self._steps_left,
-            "controller": self.params["controller"],
-            "task": self.params["task"],
-            "scenario": self.scenario_name,
-            "q": q.tolist(),
-            "qd": qd.tolist(),
-            "loop": {**self._loop_stats.summary(self.config.rate_hz, self.config.realtime), "timer_slack": self.timer_slack},
-            "skeleton": {
-                "source": self.config.source,
-                "frame_age_s": None if self._last_frame_tick is None else (k - self._last_frame_tick) * self.dt_s,
-                "stale": self._is_stale(k),
-                "bodies": status.get("bodies", 0),
-                "frames": self._frames_applied,
-                "rejected": self.rejects.snapshot().to_json(),
-            },
-            "stale_braking": stale_braking,
-            "human": capsules_json(obstacles),
-            "recording": self.recording_status(),
-            "params": dict(self.params),
-        }
-        snap.update(tick_fields(self.robot, self._tick.risk_space, res, obstacles, stale_braking))
-        self._snapshot = snap
-
-
-__all__ = ["Engine", "EngineConfig", "ACTIONS", "ARMED_REFUSED_ACTIONS", "ARMED_REFUSED_PARAMS", "REGIONS"]
+__all__ = ["ACTIONS", "ARMED_REFUSED_ACTIONS", "ARMED_REFUSED_PARAMS", "REGIONS", "Engine", "EngineConfig"]
