@@ -7,6 +7,7 @@
 * app.runtime.engine_config — :class:`EngineConfig` (re-exported here);
 * app.runtime.frame_intake — how skeleton frames reach the loop (a part of the Engine);
 * app.runtime.engine_recording — recording commands; app.runtime.engine_snapshot — the snapshot;
+* app.runtime.drives_link — what the drives use: the robot state, the bumpless sync, the armed flag;
 * app.runtime.controllers — the tick built from the parameters (rebuilt only where they changed);
 * app.sim.closed_loop — the pure step (shared with the paper's simulations);
 * app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live), and
@@ -32,6 +33,7 @@ known person meanwhile would be unsafe, so it stops).
 
 from __future__ import annotations
 
+import gc
 import queue
 import threading
 import time
@@ -45,6 +47,7 @@ from app.geometry.capsules import ObstacleCapsules
 from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.runtime.controllers import ControllerFactory
+from app.runtime.drives_link import DrivesLink
 from app.runtime.engine_config import EngineConfig
 from app.runtime.engine_recording import RecordingControl
 from app.runtime.engine_snapshot import SnapshotSource
@@ -73,10 +76,11 @@ ARMED_REFUSED_PARAMS = ("task", "controller")
 DISARM_FIRST = "the drives are armed: disarm first (it would move the real arm)"
 
 
-class Engine(FrameIntake, RecordingControl, SnapshotSource):
+class Engine(FrameIntake, RecordingControl, SnapshotSource, DrivesLink):
     """The loop and its commands: run state (running, stepping, reset, scenario), parameters, the
-    drives' sync and armed guard, ticks live or headless. How frames come in, recording and the
-    snapshot are its parts' (app.runtime.frame_intake, engine_recording, engine_snapshot)."""
+    armed guard, ticks live or headless. How frames come in, recording, the snapshot and the
+    drives' side (robot state, sync, the armed flag) are its parts' (app.runtime.frame_intake,
+    engine_recording, engine_snapshot, drives_link)."""
 
     def __init__(self, config: EngineConfig | None = None, params: dict | None = None, robot: RobotModel | None = None):
         self.config = config or EngineConfig()
@@ -119,7 +123,9 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             self._load_scenario(self.config.scenario)
         self.running = self.config.autostart
         self._publish(None)
+
     # ------------------------------------------------------------------ construction helpers
+
     def _reset_state(self):
         self.k = 0
         self.q = self._home.copy()
@@ -138,9 +144,11 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
         self._schedule_i = 0
         self._steps_left = 0
         self._steps_idle.set()
+
     def _rebuild_controller(self):
         self._tick = self._factory.tick_for(self.params)
         self._closed_loop = ClosedLoop(self._tick, self.dt_s, self.limits.q_min_rad, self.limits.q_max_rad, self.report_acc)
+
     def _load_scenario(self, name: str):
         from app.sim.scenarios import SCENARIOS
 
@@ -149,7 +157,9 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
         self._scenario = SCENARIOS[name](seed=self.config.seed, noise_m=self.config.noise_m, latency_s=self.config.latency_s)
         self.scenario_name = name
         self.simulated_person = True
+
     # ------------------------------------------------------------------ thread-safe interface
+
     def submit(self, fn, timeout_s: float = 2.0):
         """Run ``fn()`` on the loop thread between two ticks and return its result (or raise its
         error). Without a running loop thread it runs at once."""
@@ -166,6 +176,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
         if "error" in box:
             raise box["error"]
         return box.get("result")
+
     def set_params(self, changes: dict) -> dict:
         new = P.apply_changes(self.params, changes)  # validate in the caller: 4xx without touching the loop
 
@@ -180,6 +191,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
 
         self.submit(apply)
         return new
+
     def run_action(self, action: str, steps: int | None = None) -> dict:
         if action not in ACTIONS:
             raise ParamError("action", f"must be one of {', '.join(ACTIONS)}, got {action!r}")
@@ -202,6 +214,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             self._steps_idle.wait(STEP_WAIT_S)
             out = {"running": self.running, "tick": self.k, "stepping": self._steps_left}
         return out
+
     def load_scenario(self, name: str) -> dict:
         from app.sim.scenarios import SCENARIOS
 
@@ -214,52 +227,34 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             return {"scenario": name}
 
         return self.submit(apply)
+
     def set_schedule(self, schedule) -> None:
         """Headless runs: apply ``schedule``'s frames at their ticks (app.runtime.schedule), so
         the run is a function of the file, never of the machine's load."""
         self._schedule, self._schedule_i = schedule, 0
         self.simulated_person = False
+
     def push_frame(self, frame, source: str = "api") -> None:
         """Called by sources (any thread): the frame is applied at the next tick."""
         self._inbox.put((frame, source))
-    def robot_state(self) -> dict:
-        """The newest (tick, t_s, q, qd, stale_braking), at any rate, without waiting on the loop."""
-        return self.state_out.read()
-    def sync_to(self, q_rad) -> dict:
-        """Put the simulated arm at ``q_rad`` at rest (arming real drives: no jump). The joint
-        vector must be finite and inside the limits."""
-        q = np.asarray(q_rad, dtype=float)
-        if q.shape != (self.robot.n,) or not np.all(np.isfinite(q)):
-            raise ParamError("q_rad", f"need {self.robot.n} finite joint angles, got {q_rad!r}")
-        if np.any(q < self.robot.q_min_rad) or np.any(q > self.robot.q_max_rad):
-            raise ParamError("q_rad", "outside the joint limits: move the arm inside its limits before arming")
 
-        def apply():
-            self._end_steps()  # steps run faster than real time: none survives the drives' sync
-            self.q = q.copy()
-            self.qd = np.zeros(self.robot.n)
-            self._record("/commands", {"action": "sync", "arg": q.tolist()})
-            self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
-            return {"tick": self.k, "q": self.q.tolist()}
-
-        return self.submit(apply)
-    @property
-    def armed(self) -> bool:
-        """The drives' armed flag (raised by their arming path through ``state_out``)."""
-        return self.state_out.armed
     def _refuse_if_armed(self, what: str) -> None:
         """On the loop thread, between two ticks: the arming's flag and its sync are ordered with
         every command, so nothing issued around the arming instant slips through."""
         if self.state_out.armed:
             raise RiskspaceError(f"{what}: {DISARM_FIRST}")
+
     def _end_steps(self) -> None:
         self._steps_left = 0
         self._steps_idle.set()
+
     @property
     def loop_alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
     def report(self) -> dict:
         return self.report_acc.report(self.rejects.total)
+
     def last_tick_summary(self) -> tuple[float, float, float, float] | None:
         """``(min obstacle distance [m], min self distance [m], ||r_+||, tracking error [m])`` of
         the newest tick (None before the first, or while braking on stale tracking). Headless
@@ -267,6 +262,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
         return None if self._last_res is None else self._last_res.summary()
 
     # ------------------------------------------------------------------ loop
+
     def warmup(self) -> None:
         """Compile (or load from numba's cache) every kernel the loop uses, before real time
         starts: a first compile takes seconds and must not happen inside a 1 ms tick. Pure: no
@@ -280,18 +276,24 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             res.summary()
             _ = res.out, res.risk
         self.robot.kinematics(self.q, self.qd)
+
     def start(self):
         if self._thread is not None:
             return
         self.warmup()
         self._stop.clear()
         if self.config.realtime:
+            # everything alive now (modules, numba, pinocchio, the engine: ~130k objects) leaves
+            # the collector's view: a full collection over them took 130-150 ms here (loaded VM): a stalled loop
+            gc.collect()
+            gc.freeze()
             self._worker = SkeletonWorker(self.human, self._inbox, self.rejects, lambda: self.k * self.dt_s)
             self._worker.start()
             self._publisher = Publisher(self._publish)
             self._publisher.start()
         self._thread = threading.Thread(target=self._loop, name="control-loop", daemon=True)
         self._thread.start()
+
     def stop(self):
         self._stop.set()
         if self._thread is not None:
@@ -303,6 +305,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
         self._worker = self._publisher = None
         if self._recorder is not None:
             self.stop_recording()
+
     def run_ticks(self, n: int, progress=None):
         """Headless: run n ticks now, as fast as possible (record, replay, tests)."""
         for _ in range(n):
@@ -310,6 +313,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             self._step()
             if progress is not None:
                 progress.update(1)
+
     def _loop(self):
         if self.config.realtime:
             self.timer_slack = tighten_timer_slack()  # this thread's sleeps end on time (app.runtime.rt)
@@ -330,6 +334,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
                     next_t = time.perf_counter()
             else:
                 self._loop_stats.add(0.0, t1 - t0, period)
+
     def _drain_commands(self):
         if self._cmds.empty():  # the usual tick: no command, no exception raised and caught
             return
@@ -344,6 +349,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             except Exception as exc:  # noqa: BLE001  (handed back to the caller's thread)
                 box["error"] = exc
             done.set()
+
     def _command(self, action, arg):
         """Run-state commands (recorded: they change the trajectory)."""
         if action == "start":
@@ -370,6 +376,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             self._reset_state()
             self._build_human_model()
         self._record("/commands", {"action": action, "arg": arg})
+
     def _step(self):
         self._iter += 1
         if self.running:
@@ -389,6 +396,7 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource):
             self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
             if self._iter % max(1, int(round(1.0 / (SNAPSHOT_HZ * self.dt_s)))) == 0:
                 self._publish(self._last_res)
+
     def _advance(self):
         """One control tick at t = k dt."""
         k, dt = self.k, self.dt_s
