@@ -106,3 +106,25 @@ def test_steps_in_progress_end_when_the_drives_arm():
         np.testing.assert_array_equal(st["q"], q_drives)
     finally:
         eng.stop()
+
+
+@pytest.mark.realtime
+def test_the_flag_reaches_the_loop_in_its_own_process():
+    """serve's engine runs in a child process: the drives (in the server's process) raise the flag
+    in the shared state buffer, and the child's loop refuses."""
+    from app.runtime.process import EngineProcess
+
+    eng = EngineProcess(EngineConfig(realtime=True, autostart=False))
+    try:
+        q = [float(x) + 0.01 for x in eng.robot.q_home_rad]
+        eng.state_out.set_armed(True)
+        assert eng.sync_to(q)["q"] == q
+        with pytest.raises(RiskspaceError, match="disarm first"):
+            eng.run_action("reset")
+        with pytest.raises(RiskspaceError, match="disarm first"):
+            eng.load_scenario("exp1")
+        np.testing.assert_array_equal(eng.robot_state()["q"], q)
+        eng.state_out.set_armed(False)
+        assert eng.run_action("reset")["tick"] == 0
+    finally:
+        eng.stop()
