@@ -4,9 +4,15 @@
     inbox + commands ──(between ticks)──▶ human model ──▶ ClosedLoop (app.sim.closed_loop: tick,
         bounded command, integrator, report) ──▶ RobotStateBuffer, recorder queue, Publisher
 
+* app.runtime.engine_config — :class:`EngineConfig` (re-exported here);
+* app.runtime.frame_intake — how skeleton frames reach the loop (a part of the Engine);
+* app.runtime.engine_recording — recording commands; app.runtime.engine_snapshot — the snapshot;
+* app.runtime.drives_link — what the drives use: the robot state, the bumpless sync, the armed flag;
 * app.runtime.controllers — the tick built from the parameters (rebuilt only where they changed);
 * app.sim.closed_loop — the pure step (shared with the paper's simulations);
-* app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live);
+* app.runtime.state_buffer — the newest q, q̇ for the drives (a seqlock, shared memory live), and
+  the drives' armed flag: while it is up the loop refuses reset, step, scenario, task and
+  controller, between two ticks, so nothing slips through around the arming instant;
 * app.runtime.workers — the human model beside the loop;
 * app.runtime.publisher — the ~30 Hz snapshot of one tick; app.runtime.contracts its records;
 * app.runtime.loop_stats — jitter, compute time, overruns.
@@ -27,10 +33,10 @@ known person meanwhile would be unsafe, so it stops).
 
 from __future__ import annotations
 
+import gc
 import queue
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,16 +47,21 @@ from app.geometry.capsules import ObstacleCapsules
 from app.robot.model import RobotModel
 from app.runtime import params as P
 from app.runtime.controllers import ControllerFactory
+from app.runtime.drives_link import DrivesLink
+from app.runtime.engine_config import EngineConfig
+from app.runtime.engine_recording import RecordingControl
+from app.runtime.engine_snapshot import SnapshotSource
+from app.runtime.frame_intake import FrameIntake
 from app.runtime.loop_stats import LoopStats, sleep_until
-from app.runtime.publisher import SNAPSHOT_HZ, Publisher, build_snapshot, skeleton_status
-from app.runtime.recording import FORMAT, Recorder
+from app.runtime.publisher import SNAPSHOT_HZ, Publisher
+from app.runtime.recording import Recorder
+from app.runtime.rt import tighten_timer_slack
 from app.runtime.state_buffer import RobotStateBuffer
 from app.runtime.workers import SkeletonWorker
 from app.sim.closed_loop import ClosedLoop
 from app.sim.integrator import integrate
 from app.sim.report import ReportAccumulator
-from app.skeleton.format import FrameError, RejectCounter
-from app.skeleton.human_model import HumanModel
+from app.skeleton.format import RejectCounter
 
 STATE_RECORD_HZ = 100.0
 SKELETON_HZ = 30.0
@@ -58,32 +69,19 @@ ACTIONS = ("start", "pause", "reset", "step")
 MAX_STEPS = 10_000  # per "step" command (the API answers 422 beyond)
 STEP_CHUNK = 50  # ticks advanced per loop iteration while stepping: the loop keeps answering commands
 STEP_WAIT_S = 60.0  # a step call waits at most this long for its ticks (10 000 take ~0.2 s live)
+#: refused while the drives are armed (they would move the real arm hard): these actions, a
+#: scenario, and a change of these parameters
+ARMED_REFUSED_ACTIONS = ("reset", "step")
+ARMED_REFUSED_PARAMS = ("task", "controller")
+DISARM_FIRST = "the drives are armed: disarm first (it would move the real arm)"
 
 
-@dataclass(frozen=True)
-class EngineConfig:
-    rate_hz: float = 1000.0
-    realtime: bool = True
-    seed: int = 0
-    scenario: str | None = "exp2"  # simulated person, or None for a live source
-    source: str = "sim:exp2"  # description only (the CLI spec)
-    stale_after_s: float = 0.2
-    T_robot_camera: tuple | None = None  # 4x4 robot <- camera, as nested tuples
-    autostart: bool = True
-    noise_m: float = 0.0  # simulated sensor: Gaussian joint noise [m]
-    latency_s: float = 0.0  # simulated sensor: the frame at t shows the pose at t - latency
-    #: tighter joint limits (q_min, q_max, v_max, a_max tuples, NaN = the DH file's), e.g. the
-    #: drives file's: the engine enforces the tighter of these and the DH file's
-    joint_limits: tuple | None = None
+class Engine(FrameIntake, RecordingControl, SnapshotSource, DrivesLink):
+    """The loop and its commands: run state (running, stepping, reset, scenario), parameters, the
+    armed guard, ticks live or headless. How frames come in, recording, the snapshot and the
+    drives' side (robot state, sync, the armed flag) are its parts' (app.runtime.frame_intake,
+    engine_recording, engine_snapshot, drives_link)."""
 
-    def __post_init__(self):
-        if not (isinstance(self.rate_hz, (int, float)) and 10.0 <= self.rate_hz <= 50_000.0):
-            raise ParamError("rate_hz", f"must be in [10, 50000] Hz, got {self.rate_hz!r}")
-        if not (0.01 <= self.stale_after_s <= 10.0):
-            raise ParamError("stale_after_s", f"must be in [0.01, 10] s, got {self.stale_after_s!r}")
-
-
-class Engine:
     def __init__(self, config: EngineConfig | None = None, params: dict | None = None, robot: RobotModel | None = None):
         self.config = config or EngineConfig()
         self.robot = robot or RobotModel()
@@ -97,12 +95,14 @@ class Engine:
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # (frame, source label) from sources
         self._cmds: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done Event, result holder)
         self._steps_idle = threading.Event()  # set while no "step" command is being worked off
+        self._direct = threading.RLock()  # commands without a loop thread (headless)
         self._snapshot = None  # app.runtime.contracts.Snapshot (the first one is published below)
         self._recorder: Recorder | None = None
         self._last_frame = None
         self.simulated_person = bool(self.config.scenario)
         self._last_recording: dict | None = None
         self._thread: threading.Thread | None = None
+        self.timer_slack = "not set (no real-time loop)"  # app.runtime.rt.tighten_timer_slack, in words
         self._stop = threading.Event()
         self.replaying = False  # replay feeds recorded frames; no scenario, no live inbox
         self._schedule = None  # FrameSchedule: a file's frames applied at the ticks of their stamps (headless)
@@ -125,12 +125,6 @@ class Engine:
         self._publish(None)
 
     # ------------------------------------------------------------------ construction helpers
-    def _build_human_model(self):
-        T = None if self.config.T_robot_camera is None else np.asarray(self.config.T_robot_camera, float)
-        self.human = HumanModel(T_robot_camera=T, stale_after_s=self.config.stale_after_s)
-        self._obstacles = ObstacleCapsules.empty()
-        if getattr(self, "_worker", None) is not None:
-            self._worker.human = self.human
 
     def _reset_state(self):
         self.k = 0
@@ -165,12 +159,14 @@ class Engine:
         self.simulated_person = True
 
     # ------------------------------------------------------------------ thread-safe interface
+
     def submit(self, fn, timeout_s: float = 2.0):
         """Run ``fn()`` on the loop thread between two ticks and return its result (or raise its
         error). Without a running loop thread it runs at once."""
         if self._thread is None or not self._thread.is_alive():
-            result = fn()
-            self._publish(self._last_res)
+            with self._direct:  # no loop thread: commands from several threads still run one at a time
+                result = fn()
+                self._publish(self._last_res)
             return result
         done = threading.Event()
         box: dict = {}
@@ -185,6 +181,9 @@ class Engine:
         new = P.apply_changes(self.params, changes)  # validate in the caller: 4xx without touching the loop
 
         def apply():
+            moving = [k for k in ARMED_REFUSED_PARAMS if k in changes and changes[k] != self.params.get(k)]
+            if moving:
+                self._refuse_if_armed(", ".join(moving))
             self.params = P.apply_changes(self.params, changes)
             self._rebuild_controller()
             self._record("/params", {"changes": changes})
@@ -203,6 +202,8 @@ class Engine:
                 raise ParamError("steps", f"must be an integer in [1, {MAX_STEPS}], got {steps!r}")
 
         def apply():
+            if action in ARMED_REFUSED_ACTIONS:
+                self._refuse_if_armed(action)
             self._command(action, steps)
             return {"running": self.running, "tick": self.k, "stepping": self._steps_left}
 
@@ -221,6 +222,7 @@ class Engine:
             raise ParamError("name", f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
 
         def apply():
+            self._refuse_if_armed(f"scenario {name}")
             self._command("scenario", name)
             return {"scenario": name}
 
@@ -236,31 +238,15 @@ class Engine:
         """Called by sources (any thread): the frame is applied at the next tick."""
         self._inbox.put((frame, source))
 
-    def snapshot(self):
-        """The newest :class:`~app.runtime.contracts.Snapshot` (immutable, swapped in whole)."""
-        return self._snapshot
+    def _refuse_if_armed(self, what: str) -> None:
+        """On the loop thread, between two ticks: the arming's flag and its sync are ordered with
+        every command, so nothing issued around the arming instant slips through."""
+        if self.state_out.armed:
+            raise RiskspaceError(f"{what}: {DISARM_FIRST}")
 
-    def robot_state(self) -> dict:
-        """The newest (tick, t_s, q, qd, stale_braking), at any rate, without waiting on the loop."""
-        return self.state_out.read()
-
-    def sync_to(self, q_rad) -> dict:
-        """Put the simulated arm at ``q_rad`` at rest (arming real drives: no jump). The joint
-        vector must be finite and inside the limits."""
-        q = np.asarray(q_rad, dtype=float)
-        if q.shape != (self.robot.n,) or not np.all(np.isfinite(q)):
-            raise ParamError("q_rad", f"need {self.robot.n} finite joint angles, got {q_rad!r}")
-        if np.any(q < self.robot.q_min_rad) or np.any(q > self.robot.q_max_rad):
-            raise ParamError("q_rad", "outside the joint limits: move the arm inside its limits before arming")
-
-        def apply():
-            self.q = q.copy()
-            self.qd = np.zeros(self.robot.n)
-            self._record("/commands", {"action": "sync", "arg": q.tolist()})
-            self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
-            return {"tick": self.k, "q": self.q.tolist()}
-
-        return self.submit(apply)
+    def _end_steps(self) -> None:
+        self._steps_left = 0
+        self._steps_idle.set()
 
     @property
     def loop_alive(self) -> bool:
@@ -275,56 +261,14 @@ class Engine:
         readers (evaluate) sample it between ``run_ticks`` calls."""
         return None if self._last_res is None else self._last_res.summary()
 
-    # recording
-    def start_recording(self, path) -> dict:
-        def apply():
-            if self._recorder is not None and self._recorder.active:
-                raise RiskspaceError(f"already recording to {self._recorder.path}")
-            try:
-                rec = Recorder(path, robot=self.robot)  # robot: the Foxglove channels' arm
-            except OSError as exc:
-                raise RiskspaceError(f"cannot record to {path}: {exc}") from exc
-            self._recorder = rec
-            rec.put("/meta", self.k, self.k * self.dt_s, self._meta())
-            # start the person's filter fresh (its history is not in the file), and re-apply the
-            # newest frame at once so the person never vanishes from the controller's view
-            self._build_human_model()
-            self._record("/commands", {"action": "human_reset", "arg": None})
-            if self._last_frame is not None:
-                self._apply_frame(*self._last_frame)
-            return rec.status()
-
-        return self.submit(apply)
-
-    def stop_recording(self) -> dict:
-        def apply():
-            rec = self._recorder
-            if rec is None:
-                raise RiskspaceError("not recording")
-            rec.put("/report", self.k, self.k * self.dt_s, {"report": self.report()})
-            self._recorder = None
-            return rec
-
-        rec = self.submit(apply)
-        rec.close()
-        self._last_recording = rec.status()
-        return self._last_recording
-
-    def recording_status(self) -> dict:
-        rec = self._recorder
-        if rec is not None:
-            st = rec.status()
-            if rec.error:  # the writer gave up (disk full...): drop it, keep the reason
-                self._recorder = None
-                self._last_recording = st
-            return st
-        return self._last_recording or {"active": False}
-
     # ------------------------------------------------------------------ loop
+
     def warmup(self) -> None:
         """Compile (or load from numba's cache) every kernel the loop uses, before real time
         starts: a first compile takes seconds and must not happen inside a 1 ms tick. Pure: no
         state changes."""
+        if self._last_res is not None:  # the probes reuse the tick's workspace: keep the newest result's numbers
+            self._last_res.detach()
         probe = ObstacleCapsules.spheres([[2.0, 0.0, 1.0]], 0.05)
         for obstacles in (self._obstacles, probe):
             res = self._tick(self.q, self.qd, obstacles, self.k * self.dt_s, self.dt_s)
@@ -339,6 +283,10 @@ class Engine:
         self.warmup()
         self._stop.clear()
         if self.config.realtime:
+            # everything alive now (modules, numba, pinocchio, the engine: ~130k objects) leaves
+            # the collector's view: a full collection over them took 130-150 ms here (loaded VM): a stalled loop
+            gc.collect()
+            gc.freeze()
             self._worker = SkeletonWorker(self.human, self._inbox, self.rejects, lambda: self.k * self.dt_s)
             self._worker.start()
             self._publisher = Publisher(self._publish)
@@ -367,6 +315,8 @@ class Engine:
                 progress.update(1)
 
     def _loop(self):
+        if self.config.realtime:
+            self.timer_slack = tighten_timer_slack()  # this thread's sleeps end on time (app.runtime.rt)
         period = self.dt_s
         next_t = time.perf_counter()
         while not self._stop.is_set():
@@ -386,6 +336,8 @@ class Engine:
                 self._loop_stats.add(0.0, t1 - t0, period)
 
     def _drain_commands(self):
+        if self._cmds.empty():  # the usual tick: no command, no exception raised and caught
+            return
         while True:
             try:
                 fn, done, box = self._cmds.get_nowait()
@@ -430,6 +382,9 @@ class Engine:
         if self.running:
             self._advance()
         elif self._steps_left > 0:
+            if self.state_out.armed:  # armed mid-way: the remaining steps are dropped
+                self._end_steps()
+                return
             n = min(self._steps_left, STEP_CHUNK)
             self._steps_left -= n
             for _ in range(n):
@@ -450,7 +405,8 @@ class Engine:
         obstacles = self._obstacles
         live_stale = not self.simulated_person and self._is_stale(k)  # simulated people are never stale
         self._stale_braking = live_stale
-        st = self._closed_loop.step(self.q, self.qd, obstacles, self.task_phase_s, self._ssm_scale, braking=live_stale)
+        q0, qd0 = self.q, self.qd  # the pose this tick's result (pairs, tool, region) is of
+        st = self._closed_loop.step(q0, qd0, obstacles, self.task_phase_s, self._ssm_scale, braking=live_stale)
         self.q, self.qd, self.task_phase_s, self._ssm_scale = st.q, st.qd, st.phase_s, st.speed_scale
         res = st.res
         self.k = k + 1
@@ -463,117 +419,7 @@ class Engine:
         if self._recorder is not None and k % max(1, int(round(1.0 / (STATE_RECORD_HZ * dt)))) == 0:
             self._record("/state", {"q": self.q.tolist(), "qd": self.qd.tolist(), "region": res.region if res else "S_o"})
         if k % max(1, int(round(1.0 / (SNAPSHOT_HZ * dt)))) == 0:
-            self._request_publish(res)
-
-    def _is_stale(self, k: int) -> bool:
-        last = self._last_frame_tick
-        return last is None or (k - last) * self.dt_s > self.config.stale_after_s
-
-    def _take_frames(self, t: float):
-        """Skeleton frames reach the controller here, at a tick that is recorded.
-
-        Live (a worker thread exists): the worker already ran the human model on the frame; the
-        loop only adopts its result. Headless and replay: the human model runs here, in the loop.
-        Either way the obstacles are a function of the frame sequence, so replay matches."""
-        if self.replaying:
-            return
-        want_sim = self._scenario is not None and self.k % self._sim_period == 0
-        if self._worker is not None:  # the simulated person's next frame is asked for after the tick
-            for frame, source, obstacles in self._worker.results():
-                self._adopt(frame, source, obstacles)
-            return
-        if want_sim:
-            self._apply_frame(self._scenario.frame_at(t, self._robot_points()), "sim")
-        if self._schedule is not None:
-            self._schedule_i, due = self._schedule.due(self._schedule_i, self.k)
-            for frame in due:
-                self._apply_frame(frame, self._schedule.source)
-        while True:
-            try:
-                frame, src = self._inbox.get_nowait()
-            except queue.Empty:
-                break
-            self._apply_frame(frame, src)
-
-    def apply_recorded_frame(self, frame, source: str):
-        """Replay: apply a recorded frame at the current tick (as the live run did)."""
-        self._apply_frame(frame, source)
-
-    def _apply_frame(self, frame, source: str):
-        try:
-            obstacles = self.human.update(frame, self.k * self.dt_s)
-        except FrameError as exc:  # e.g. a camera-frame skeleton without extrinsics: counted, not fatal
-            self.rejects.reject(exc)
-            return
-        self._adopt(frame, source, obstacles)
-
-    def _adopt(self, frame, source: str, obstacles):
-        self._obstacles = obstacles
-        self._last_frame = (frame, source)
-        self._frames_applied += 1
-        self._last_frame_tick = self.k
-        if self._recorder is not None:  # the frame's JSON only when something records it
-            self._record("/skeleton", {"source": source, "frame": frame.to_json()})
-
-    def _robot_points(self) -> np.ndarray:
-        kin = self.robot.kinematics(self.q, self.qd)
-        a, b = self.robot.capsules_world(kin)
-        return np.vstack([b[-1], a[-1], a[-2]])  # tool tip, wrist, elbow
-
-    def _record(self, channel: str, payload: dict):
-        if self._recorder is not None:
-            self._recorder.put(channel, self.k, self.k * self.dt_s, payload)
-
-    def _meta(self) -> dict:
-        return {
-            "format": FORMAT,
-            "robot": self.robot.dh.name,
-            "rate_hz": self.config.rate_hz,
-            "dt_s": self.dt_s,
-            "seed": self.config.seed,
-            "scenario": self.scenario_name,
-            "source": self.config.source,
-            "stale_after_s": self.config.stale_after_s,
-            "T_robot_camera": self.config.T_robot_camera,
-            "params": dict(self.params),
-            "tick": self.k,
-            "q": self.q.tolist(),
-            "qd": self.qd.tolist(),
-            "task_phase_s": self.task_phase_s,
-            "ssm_scale": self._ssm_scale,
-            "joint_limits": self.limits.to_json(),
-            "running": self.running,
-        }
-
-    # ------------------------------------------------------------------ snapshot
-    def _request_publish(self, res):
-        """The loop hands the tick it just ran over; the publisher thread (live) builds the dict."""
-        state = (res, self.k, self.q, self.qd, self._stale_braking, self._obstacles)
-        if self._publisher is not None:
-            self._publisher.offer(*state)
-        else:
-            self._publish(*state)
-
-    def _publish(self, res, k=None, q=None, qd=None, stale_braking=None, obstacles=None):
-        """Store the snapshot of one tick (by default the newest); every field from that tick."""
-        k = self.k if k is None else k
-        q = self.q if q is None else q
-        qd = self.qd if qd is None else qd
-        stale_braking = self._stale_braking if stale_braking is None else stale_braking
-        obstacles = self._obstacles if obstacles is None else obstacles
-        status = self.human.status(k * self.dt_s)
-        skeleton = skeleton_status(self.config.source, self.scenario_name, self.simulated_person, k, self.dt_s,
-                                   self._last_frame_tick, self.config.stale_after_s, tuple(status.get("bodies") or ()),
-                                   self._frames_applied, self.rejects.snapshot().to_json())
-        snap = build_snapshot(self.robot, self._tick.risk_space, res, tick=k, dt_s=self.dt_s, q=q, qd=qd,
-                              stale_braking=stale_braking, obstacles=obstacles, skeleton=skeleton, running=self.running,
-                              stepping=self._steps_left, params=self.params, scenario=self.scenario_name,
-                              loop=self._loop_stats.summary(self.config.rate_hz, self.config.realtime),
-                              recording=self.recording_status())
-        self._snapshot = snap
-        rec = self._recorder  # the Foxglove channels are drawn from it on the recorder's thread
-        if rec is not None:
-            rec.put_snapshot(snap)
+            self._request_publish(res, k, q0, qd0)  # one pose: the result and the q it was computed at
 
 
-__all__ = ["Engine", "EngineConfig", "ACTIONS", "REGIONS"]
+__all__ = ["ACTIONS", "ARMED_REFUSED_ACTIONS", "ARMED_REFUSED_PARAMS", "REGIONS", "Engine", "EngineConfig"]
