@@ -5,6 +5,8 @@ run's risk — checked against pinocchio and the recorded trajectory, not agains
 
 from __future__ import annotations
 
+import dataclasses
+
 import collections
 import json
 
@@ -272,7 +274,7 @@ def test_close_waits_for_a_backlog_of_scenes_while_the_writer_progresses(tmp_pat
     rec.put("/meta", 0, 0.0, eng._meta())
     n = 400
     for k in range(n):
-        rec.put_snapshot({**snap, "tick": k * 40, "t_s": k * 0.04})
+        rec.put_snapshot(dataclasses.replace(snap, tick=k * 40, t_s=k * 0.04))
     rec.put("/report", n * 40, n * 0.04, {"report": eng.report()})
     rec.close(timeout_s=0.05)  # far less than 400 scenes take
     assert rec.status()["active"] is False and rec.error is None
