@@ -302,9 +302,11 @@ def orientation_weight(r, J_r):
 
 
 @njit(**_JIT)
-def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta):
+def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta,
+                   q_err, K_null):
     """qdd_o of the Cartesian impedance task (see app.control.tasks.CartesianImpedance); the
-    orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk)."""
+    orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk), the null space under
+    ``-B_null qd - K_null q_err`` (q_err = q - q_posture)."""
     n = qd.shape[0]
     Jv = Jx6[:3]
     xd = Jv @ qd
@@ -322,7 +324,7 @@ def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, 
         G[i, i] += lam * lam
     Jinv = Jt.T @ np.linalg.solve(G, np.eye(6))
     N = np.eye(n) - Jinv @ Jt
-    return Jinv @ rhs + N @ (-B_null * qd), xd
+    return Jinv @ rhs + N @ (-B_null * qd - K_null * q_err), xd
 
 
 @njit(**_JIT)
@@ -410,7 +412,8 @@ def fused_vic_tick(
     else:
         qdd_o, xd = cartesian_task(
             Jx, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
-            gains[0], gains[1], gains[2], gains[3], gains[4], orientation_weight(risk.r, risk.J_r),
+            gains[0], gains[1], gains[2], gains[3], gains[4], gains[5] * orientation_weight(risk.r, risk.J_r),
+            q - q_ref, gains[6],
         )
     if use_box:
         lo, hi, blo, bhi = acceleration_box(q, qd, dt, box_q_min, box_q_max, box_v_max, box_a_max)

@@ -102,18 +102,41 @@ class CartesianImpedance:
     B_w: float = 5.0  # orientation: pure damping
     B_null: float = 5.0  # joint damping in the task's null space
     dls_damping: float = 0.02
+    #: weight of the orientation rows against the position rows in the damped least squares
+    #: (multiplies beta): 1, the paper's (position and orientation solved together); < 1 puts the
+    #: position first, so a wrist singularity of the 6 x n J_x (which the 3 x n position Jacobian
+    #: does not share) no longer stalls the position task (see the module docstring)
+    W_ori: float = 1.0
+    #: joint stiffness toward ``q_posture_rad`` in the task's null space (with B_null: a posture
+    #: impedance): 0, the paper's (damping only; the null space then drifts by the self-motion of
+    #: the acceleration-level inverse, and does not come back after an avoidance)
+    K_null: float = 0.0
+    q_posture_rad: object = None  # (n,) or None (no posture: K_null acts on nothing)
     name: str = "cartesian_impedance"
 
     def __post_init__(self):
-        for f in ("K_x", "B_x", "B_w", "B_null", "dls_damping"):
+        for f in ("K_x", "B_x", "B_w", "B_null", "dls_damping", "W_ori", "K_null"):
             _positive(f, getattr(self, f), allow_zero=f != "B_x")
-        object.__setattr__(self, "_gains", np.array([self.K_x, self.B_x, self.B_w, self.B_null, self.dls_damping], float))
+        if self.W_ori > 1.0:
+            raise ParamError("W_ori", f"must be in [0, 1], got {self.W_ori!r}")
+        if self.q_posture_rad is not None:
+            q = np.array(self.q_posture_rad, dtype=float)
+            if q.ndim != 1 or not np.all(np.isfinite(q)):
+                raise ParamError("q_posture_rad", f"need a finite joint vector, got {self.q_posture_rad!r}")
+            q.setflags(write=False)
+            object.__setattr__(self, "q_posture_rad", q)
+        object.__setattr__(self, "_gains", np.array([self.K_x, self.B_x, self.B_w, self.B_null, self.dls_damping,
+                                                     self.W_ori, self.K_null if self.q_posture_rad is not None else 0.0],
+                                                    float))
 
     def with_gains(self, **kw) -> "CartesianImpedance":
         return replace(self, **kw)
 
     def kernel_args(self, t_s: float, speed_scale: float = 1.0):
-        return TASK_CARTESIAN, self._gains, None, scaled_reference(self.trajectory, t_s, speed_scale)
+        return TASK_CARTESIAN, self._gains, self.q_posture_rad, scaled_reference(self.trajectory, t_s, speed_scale)
+
+    def _q_err(self, q):
+        return np.zeros_like(q) if self.q_posture_rad is None else q - self.q_posture_rad
 
     def terms(self, robot, kin, tool, t_s: float, beta: float = 1.0, speed_scale: float = 1.0) -> TaskTerms:
         """qdd_o (compiled, app.control._kernels.cartesian_task; :meth:`terms_numpy` is the oracle).
@@ -124,7 +147,7 @@ class CartesianImpedance:
         qdd, xd = cartesian_task(
             tool.J_x, tool.x_m, ref.xd_m_s, ref.xdd_m_s2, ref.x_m, tool.a_drift_m_s2, tool.omega_rad_s,
             tool.alpha_drift_rad_s2, kin.qd, float(self.K_x), float(self.B_x), float(self.B_w), float(self.B_null),
-            float(self.dls_damping), float(beta),
+            float(self.dls_damping), float(beta * self.W_ori), self._q_err(kin.q), float(self._gains[6]),
         )
         e = tool.x_m - ref.x_m
         return TaskTerms(qdd, tool.x_m, xd, ref, tool.J_x[:3], float(np.sqrt(e @ e)))
@@ -136,9 +159,10 @@ class CartesianImpedance:
         e = tool.x_m - ref.x_m
         ed = xd - ref.xd_m_s
         acc = ref.xdd_m_s2 - self.K_x * e - self.B_x * ed - tool.a_drift_m_s2
+        beta = beta * self.W_ori
         Jt = np.vstack([Jv, beta * tool.J_x[3:]])
         rhs = np.concatenate([acc, beta * (-self.B_w * tool.omega_rad_s - tool.alpha_drift_rad_s2)])
         Jinv = dls_inverse(Jt, self.dls_damping)
         N = np.eye(robot.n) - Jinv @ Jt
-        qdd = Jinv @ rhs + N @ (-self.B_null * kin.qd)
+        qdd = Jinv @ rhs + N @ (-self.B_null * kin.qd - self._gains[6] * self._q_err(kin.q))
         return TaskTerms(qdd, tool.x_m, xd, ref, Jv, float(np.linalg.norm(e)))

@@ -13,10 +13,10 @@ from app.control.baselines import TransposeJacobian, VelocityLevel
 from app.control.impedance import VirtualImpedance
 from app.control.tasks import CartesianImpedance, JointImpedance
 from app.control.tick import ControlTick
-from app.control.trajectory import triangle
+from app.control.trajectory import LeadIn, triangle
 from app.runtime import params as P
 
-TASK_KEYS = ("task", "K_x", "B_x", "K_q", "B_q")
+TASK_KEYS = ("task", "K_x", "B_x", "K_q", "B_q", "task_lead_in_s", "W_ori", "K_null")
 CONTROLLER_KEYS = ("controller", "k_r", "b_r", "sigma_thre", "psi", "qd_thre_rad_s", "K_x", "B_x")
 
 
@@ -48,7 +48,11 @@ class ControllerFactory:
         robot = self.robot
         if p["task"] == "triangle":
             x0 = robot.tool(robot.kinematics(self.home_q, np.zeros(robot.n))).x_m
-            return CartesianImpedance(triangle(x0, size_m=0.2, edge_time_s=1.5), K_x=p["K_x"], B_x=p["B_x"])
+            ref = triangle(x0, size_m=0.2, edge_time_s=1.5)
+            if p["task_lead_in_s"] > 0:  # start the reference at the tool, not 11.5 cm away on the first vertex
+                ref = LeadIn(ref, x0, p["task_lead_in_s"])
+            return CartesianImpedance(ref, K_x=p["K_x"], B_x=p["B_x"], W_ori=p["W_ori"], K_null=p["K_null"],
+                                      q_posture_rad=self.home_q)
         return JointImpedance(self.home_q, K_q=p["K_q"], B_q=p["B_q"])
 
     @staticmethod

@@ -1,0 +1,182 @@
+"""Clearance against tracking error, per controller and task setting: ``python -m app.sim.tradeoff``.
+
+Every controller in :data:`app.runtime.params.CONTROLLERS` (vic, tj, vl, and any registered
+later, e.g. a control-barrier filter) runs the built-in human motions (app.sim.motions) headless
+with each task setting of :data:`SETTINGS`, through the same :func:`app.evaluate.run_motion` as
+``riskspace evaluate``. Per (controller, setting) it reports, over the avoidable motions that come
+within the buffer (``stand_far`` is the nobody-near control case, reported on its own):
+
+* ``tracking_rms_m`` -- the pooled RMS tracking error ``sqrt(mean_motions(rms_i^2))``;
+* ``clearance_min_m`` / ``clearance_mean_m`` -- the worst and the mean closest approach;
+* ``contacts`` -- robot-person or self contacts;
+* ``free_rms_m`` -- the RMS tracking error on ``stand_far`` (nobody within d̄_C).
+
+Outputs ``DIR/tradeoff.json`` (every run's numbers, keys sorted, floats rounded) and
+``DIR/tradeoff.png`` (clearance against tracking error; one marker per controller, one point per
+setting, lines join a controller's settings). Deterministic: headless runs on the tick clock.
+
+The settings: ``paper`` is the task as the paper runs it (K_x = 10, B_x = 6.3246, the bare
+triangle whose first vertex is 11.5 cm from the tool, orientation rows at full weight, no
+posture); the others are the Cartesian task as ``serve`` and ``evaluate`` run it by default
+(lead-in, position first ``W_ori = 0``, posture ``K_null = 6.25``) at three stiffnesses, and
+with a 15 cm buffer (how much tracking a thinner buffer buys, at what clearance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+SERVE_TASK = {"task_lead_in_s": 1.5, "W_ori": 0.0, "K_null": 6.25}
+
+#: name -> parameter overrides (the rest are the defaults of app.runtime.params)
+SETTINGS: dict[str, dict] = {
+    "paper K10": {"K_x": 10.0, "B_x": 6.3246, "task_lead_in_s": 0.0, "W_ori": 1.0, "K_null": 0.0},
+    "K10": {"K_x": 10.0, "B_x": 6.3246, **SERVE_TASK},
+    "K50": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK},
+    "K100": {"K_x": 100.0, "B_x": 20.0, **SERVE_TASK},
+    "K50 d̄_C 0.15": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK, "dbar_C_m": 0.15},
+}
+FREE_MOTION = "stand_far"  # the control case: nobody within d̄_C
+DECIMALS = 6
+
+
+def run_grid(motions, controllers, settings: dict, progress: bool = True) -> list[dict]:
+    """One row per (setting, controller, motion) with the report fields the trade-off uses."""
+    from app.evaluate import run_motion
+
+    rows = []
+    total = len(settings) * len(controllers) * len(motions)
+    done = 0
+    for sname, over in settings.items():
+        for c in controllers:
+            for m in motions:
+                rep = run_motion(m, c, "triangle", over).report
+                rows.append({"setting": sname, "controller": c, "motion": m.name,
+                             "tracking_rms_m": rep["tracking_error_rms_m"], "clearance_m": rep["min_distance_m"],
+                             "contacts": rep["collisions"], "max_accel_ratio": rep["max_joint_accel_ratio"],
+                             "max_speed_ratio": rep["max_joint_speed_ratio"]})
+                done += 1
+                if progress:
+                    print(f"[{done}/{total}] {sname:14s} {c:4s} {m.name:18s} track {rep['tracking_error_rms_m']:.4f} m "
+                          f"clearance {rep['min_distance_m']:.3f} m", file=sys.stderr, flush=True)
+    return rows
+
+
+def aggregate(rows: list[dict], avoidable: dict[str, bool]) -> dict:
+    """Per (controller, setting): pooled tracking RMS and clearance over the avoidable motions a
+    person enters (all but :data:`FREE_MOTION`), and the nobody-near RMS."""
+    out: dict = {}
+    for r in rows:
+        key = (r["controller"], r["setting"])
+        out.setdefault(key, []).append(r)
+    agg = {}
+    for (c, s), rr in out.items():
+        busy = [r for r in rr if r["motion"] != FREE_MOTION and avoidable.get(r["motion"], True)]
+        free = [r for r in rr if r["motion"] == FREE_MOTION]
+        clr = [r["clearance_m"] for r in busy if r["clearance_m"] is not None]
+        agg.setdefault(c, {})[s] = {
+            "motions": [r["motion"] for r in busy],
+            "tracking_rms_m": math.sqrt(sum(r["tracking_rms_m"] ** 2 for r in busy) / len(busy)) if busy else None,
+            "clearance_min_m": min(clr) if clr else None,
+            "clearance_mean_m": sum(clr) / len(clr) if clr else None,
+            "contacts": int(sum(r["contacts"] for r in busy)),
+            "free_rms_m": free[0]["tracking_rms_m"] if free else None,
+        }
+    return agg
+
+
+def _round(x):
+    if isinstance(x, dict):
+        return {str(k): _round(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_round(v) for v in x]
+    if isinstance(x, float):
+        return round(x, DECIMALS) if math.isfinite(x) else None
+    return x
+
+
+def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    markers = {"vic": "o", "tj": "s", "vl": "^", "cbf": "D"}
+    for c, per in agg.items():
+        pts = [(s, v) for s, v in per.items() if v["tracking_rms_m"] is not None and v["clearance_mean_m"] is not None]
+        xs = [v["tracking_rms_m"] for _, v in pts]
+        ys = [v["clearance_mean_m"] for _, v in pts]
+        line, = ax.plot(xs, ys, marker=markers.get(c, "x"), lw=0.8, label=f"{c} (mean clearance)")
+        ax.scatter(xs, [v["clearance_min_m"] for _, v in pts], marker=markers.get(c, "x"), facecolors="none",
+                   edgecolors=line.get_color(), s=30, label=f"{c} (worst clearance)")
+        for (s, v), x, y in zip(pts, xs, ys):
+            ax.annotate(s + (f", {v['contacts']} contact" if v["contacts"] else ""), (x, y), fontsize=7,
+                        xytext=(3, 3), textcoords="offset points")
+    if reference:
+        ax.axvspan(*reference["tracking_rms_m"], color="0.9", lw=0, label=reference["label"])
+    ax.axhline(0.125, color="k", ls="--", lw=0.7)
+    ax.set_xscale("log")
+    ax.set_xlabel("tracking error, pooled RMS over the motions [m] (log)")
+    ax.set_ylabel("closest approach to a person [m]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("clearance against tracking (avoidable motions a person enters; dashed: 0.5·d̄_C)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+#: the QP-CBF filter's tracking range on the same motions, reported in issue 13 (not measured here)
+CBF_REFERENCE = {"tracking_rms_m": (0.007, 0.06), "label": "QP-CBF filter's RMS range (issue 13)"}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m app.sim.tradeoff", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="output directory (tradeoff.json, tradeoff.png)")
+    ap.add_argument("--only", help="comma-separated motion names (default: all built-in motions)")
+    ap.add_argument("--controllers", help="comma-separated (default: every registered controller)")
+    ap.add_argument("--settings", help=f"comma-separated subset of: {', '.join(SETTINGS)}")
+    ap.add_argument("--cut", type=float, default=None, help="cut every motion to this many seconds")
+    ap.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    from app.errors import RiskspaceError
+    from app.evaluate import parse_controllers, select_motions
+    from app.sim.avoidability import analyse_motion
+
+    try:
+        motions = select_motions(None, a.only, a.cut)
+        controllers = parse_controllers(a.controllers)
+        names = [s.strip() for s in a.settings.split(",")] if a.settings else list(SETTINGS)
+        bad = [s for s in names if s not in SETTINGS]
+        if bad:
+            print(f"tradeoff: unknown setting(s) {', '.join(bad)}; choose from {', '.join(SETTINGS)}", file=sys.stderr)
+            return 2
+    except RiskspaceError as exc:
+        print(f"tradeoff: {exc}", file=sys.stderr)
+        return 2
+    settings = {s: SETTINGS[s] for s in names}
+    avoidable = {m.name: analyse_motion(m).avoidable for m in motions}
+    rows = run_grid(motions, controllers, settings, progress=not a.quiet)
+    agg = aggregate(rows, avoidable)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"schema": "riskspace-tradeoff/1", "settings": settings, "controllers": controllers,
+           "avoidable": avoidable, "free_motion": FREE_MOTION, "rows": rows, "aggregate": agg,
+           "cbf_reference": {"tracking_rms_m": list(CBF_REFERENCE["tracking_rms_m"]), "source": "issue 13"}}
+    (out / "tradeoff.json").write_text(json.dumps(_round(doc), indent=1, sort_keys=True, allow_nan=False) + "\n")
+    plot(agg, out / "tradeoff.png", CBF_REFERENCE)
+    for c, per in agg.items():
+        for s, v in per.items():
+            print(f"{c:4s} {s:14s} track {v['tracking_rms_m']:.4f} m  clearance min {v['clearance_min_m']:.3f} "
+                  f"mean {v['clearance_mean_m']:.3f} m  contacts {v['contacts']}  nobody-near "
+                  f"{(v['free_rms_m'] or float('nan')):.4f} m")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
