@@ -11,6 +11,21 @@ r"""Original controllers qdd_o (paper §3: "the robot is originally stabilized w
   pair activates, which made qdd_o jump while Psi ~ 0 — against the law's continuity (§3.3).
   Rows with a zero J_r row (a pair no joint can change) do not count.
 
+  Two options beyond the paper's form, both off by default here (the paper's, which
+  ``riskspace reproduce`` runs) and on in ``serve``/``evaluate`` (app.runtime.params):
+  ``W_ori`` scales the orientation rows (``beta W_ori``): at ``W_ori = 0`` the position is solved
+  alone (``J_v^#``) and the orientation lives in the null space. Solved together, a wrist
+  singularity of the 6 x n ``J_x`` -- which the 3 x n position Jacobian does not share (measured on
+  this arm after an avoidance: sigma_min 0.001 against 0.19) -- lets the DLS damping eat the
+  position command: at K_x = 25 the tool was still 7 cm off 1 s after the obstacle left (6 mm
+  expected of the critically damped error), and at K_x >= 50 a joint ran into its speed limit,
+  where the task's scaling drops the whole task (app.control.limits) and the arm coasts.
+  ``K_null`` adds a posture stiffness toward ``q_posture_rad`` in the null space,
+  ``N (-B_null qd - K_null (q - q_posture))``: with damping alone the acceleration-level inverse's
+  self-motion drifts the posture from cycle to cycle (0.002 rad per triangle at W_ori = 1, 0.06 rad
+  at W_ori = 0.1) and leaves it wherever an avoidance pushed it; with K_null = 6.25 (critically
+  damped with B_null = 5) the posture repeats cycle for cycle.
+
 Each returns :class:`TaskTerms`, which also carries the Cartesian quantities the baselines (34),
 (35) and the reports use.
 """

@@ -142,6 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--controllers", help="comma-separated (default: every registered controller)")
     ap.add_argument("--settings", help=f"comma-separated subset of: {', '.join(SETTINGS)}")
     ap.add_argument("--cut", type=float, default=None, help="cut every motion to this many seconds")
+    ap.add_argument("--merge", nargs="*", help="tradeoff.json files of earlier runs to join into this one")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     from app.errors import RiskspaceError
@@ -161,7 +162,16 @@ def main(argv=None) -> int:
         return 2
     settings = {s: SETTINGS[s] for s in names}
     avoidable = {m.name: analyse_motion(m).avoidable for m in motions}
-    rows = run_grid(motions, controllers, settings, progress=not a.quiet)
+    rows = []
+    for path in a.merge or ():  # earlier runs (other settings or controllers) joined into this output
+        old = json.loads(Path(path).read_text())
+        rows += old["rows"]
+        settings.update({k: v for k, v in old["settings"].items() if k not in settings})
+        avoidable.update(old["avoidable"])
+        controllers += [c for c in old["controllers"] if c not in controllers]
+    # unavoidable motions say nothing about the trade-off (the aggregate leaves them out): not run
+    run_on = [m for m in motions if avoidable[m.name]]
+    rows += run_grid(run_on, controllers, {k: v for k, v in settings.items() if k in names}, progress=not a.quiet)
     agg = aggregate(rows, avoidable)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
