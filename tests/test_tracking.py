@@ -234,3 +234,33 @@ def test_task_error_is_back_below_1_cm_within_1_s_of_the_person_leaving_the_buff
     paper = _loop(robot, limits, PAPER_TASK, 8.0, _ball_in_and_out(x_home))
     k_leave_p = np.flatnonzero(paper[1] <= p["dbar_C_m"])[-1] + 1
     assert paper[0][k_leave_p + 1000:].max() > 0.01
+
+
+# ------------------------------------------------------------------------------ the trade-off figure
+def test_tradeoff_aggregate_pools_the_avoidable_motions_a_person_enters():
+    from app.sim import tradeoff as T
+
+    rows = [{"setting": "K50", "controller": "vic", "motion": m, "tracking_rms_m": e, "clearance_m": d, "contacts": c}
+            for m, e, d, c in (("a", 0.3, 0.20, 0), ("b", 0.4, 0.10, 1), ("never", 9.0, -1.0, 5),
+                               (T.FREE_MOTION, 0.001, 0.7, 0))]
+    agg = T.aggregate(rows, {"a": True, "b": True, "never": False, T.FREE_MOTION: True})["vic"]["K50"]
+    assert agg["motions"] == ["a", "b"]
+    assert agg["tracking_rms_m"] == pytest.approx(np.sqrt((0.09 + 0.16) / 2))
+    assert (agg["clearance_min_m"], agg["contacts"], agg["free_rms_m"]) == (0.10, 1, 0.001)
+    assert agg["clearance_mean_m"] == pytest.approx(0.15)
+
+
+def test_tradeoff_cli_writes_json_md_png(tmp_path, capsys):
+    import json
+
+    from app.sim import tradeoff as T
+
+    assert T.main(["--out", str(tmp_path), "--only", "walk_in_stop,stand_far", "--cut", "0.5", "--controllers", "vic",
+                   "--settings", "K50", "--quiet"]) == 0
+    doc = json.loads((tmp_path / "tradeoff.json").read_text())
+    assert {r["motion"] for r in doc["rows"]} == {"walk_in_stop", "stand_far"}
+    assert doc["settings"]["K50"]["K_x"] == 50.0
+    assert "| vic | K50 |" in (tmp_path / "tradeoff.md").read_text()
+    assert (tmp_path / "tradeoff.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert T.main(["--out", str(tmp_path), "--settings", "nope"]) == 2
+    assert "unknown setting" in capsys.readouterr().err

@@ -11,7 +11,8 @@ within the buffer (``stand_far`` is the nobody-near control case, reported on it
 * ``contacts`` -- robot-person or self contacts;
 * ``free_rms_m`` -- the RMS tracking error on ``stand_far`` (nobody within d̄_C).
 
-Outputs ``DIR/tradeoff.json`` (every run's numbers, keys sorted, floats rounded) and
+Outputs ``DIR/tradeoff.json`` (every run's numbers, keys sorted, floats rounded), ``DIR/tradeoff.md``
+(the aggregate as a table) and
 ``DIR/tradeoff.png`` (clearance against tracking error; one marker per controller, one point per
 setting, lines join a controller's settings). Deterministic: headless runs on the tick clock.
 
@@ -42,6 +43,12 @@ SETTINGS: dict[str, dict] = {
 }
 FREE_MOTION = "stand_far"  # the control case: nobody within d̄_C
 DECIMALS = 6
+
+
+def _in_order(per: dict):
+    """A controller's settings in :data:`SETTINGS` order (JSON files hold them sorted by name)."""
+    order = list(SETTINGS)
+    return sorted(per.items(), key=lambda kv: (order.index(kv[0]) if kv[0] in order else len(order), kv[0]))
 
 
 def run_grid(motions, controllers, settings: dict, progress: bool = True) -> list[dict]:
@@ -108,7 +115,7 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
     markers = {"vic": "o", "tj": "s", "vl": "^", "cbf": "D"}
     for c, per in agg.items():
-        pts = [(s, v) for s, v in per.items() if v["tracking_rms_m"] is not None and v["clearance_mean_m"] is not None]
+        pts = [(s, v) for s, v in _in_order(per) if v["tracking_rms_m"] is not None and v["clearance_mean_m"] is not None]
         xs = [v["tracking_rms_m"] for _, v in pts]
         ys = [v["clearance_mean_m"] for _, v in pts]
         line, = ax.plot(xs, ys, marker=markers.get(c, "x"), lw=0.8, label=f"{c} (mean clearance)")
@@ -118,9 +125,12 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
             ax.annotate(s + (f", {v['contacts']} contact" if v["contacts"] else ""), (x, y), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
     if reference:
-        ax.axvspan(*reference["tracking_rms_m"], color="0.9", lw=0, label=reference["label"])
+        lo, hi = reference["tracking_rms_m"]
+        ax.axvspan(lo, hi, color="0.9", lw=0, label=reference["label"])
+        ax.axvline(2 * hi, color="0.5", ls=":", lw=0.9, label="2x its worst RMS (issue 13's bar)")
     ax.axhline(0.125, color="k", ls="--", lw=0.7)
     ax.set_xscale("log")
+    ax.set_ylim(bottom=0.0)
     ax.set_xlabel("tracking error, pooled RMS over the motions [m] (log)")
     ax.set_ylabel("closest approach to a person [m]")
     ax.grid(alpha=0.3, which="both")
@@ -133,6 +143,25 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
 
 #: the QP-CBF filter's tracking range on the same motions, reported in issue 13 (not measured here)
 CBF_REFERENCE = {"tracking_rms_m": (0.007, 0.06), "label": "QP-CBF filter's RMS range (issue 13)"}
+
+
+def format_markdown(doc: dict) -> str:
+    """The aggregate as a table (what tradeoff.md holds)."""
+    lines = ["# Clearance against tracking error (`python -m app.sim.tradeoff`)", "",
+             "Per controller and task setting, over the avoidable motions a person enters ("
+             + ", ".join(sorted({r["motion"] for r in doc["rows"] if r["motion"] != doc["free_motion"]})) + "): "
+             "pooled RMS tracking error, worst and mean closest approach, contacts; *nobody near*: the RMS "
+             f"on `{doc['free_motion']}`. Settings:", ""]
+    for name, over in _in_order(doc["settings"]):
+        lines.append(f"- **{name}**: " + ", ".join(f"{k} = {v:g}" for k, v in over.items()))
+    lines += ["", "| controller | setting | track RMS [m] | worst clearance [m] | mean clearance [m] | contacts | nobody near RMS [m] |",
+              "|---|---|---|---|---|---|---|"]
+    for c, per in doc["aggregate"].items():
+        for sname, v in _in_order(per):
+            f = (lambda x, d=3: "–" if x is None else f"{x:.{d}f}")
+            lines.append(f"| {c} | {sname} | {f(v['tracking_rms_m'])} | {f(v['clearance_min_m'])} | "
+                         f"{f(v['clearance_mean_m'])} | {v['contacts']} | {f(v['free_rms_m'], 4)} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
@@ -162,7 +191,7 @@ def main(argv=None) -> int:
         return 2
     settings = {s: SETTINGS[s] for s in names}
     avoidable = {m.name: analyse_motion(m).avoidable for m in motions}
-    rows = []
+    rows, run_ctrls = [], list(controllers)
     for path in a.merge or ():  # earlier runs (other settings or controllers) joined into this output
         old = json.loads(Path(path).read_text())
         rows += old["rows"]
@@ -171,7 +200,7 @@ def main(argv=None) -> int:
         controllers += [c for c in old["controllers"] if c not in controllers]
     # unavoidable motions say nothing about the trade-off (the aggregate leaves them out): not run
     run_on = [m for m in motions if avoidable[m.name]]
-    rows += run_grid(run_on, controllers, {k: v for k, v in settings.items() if k in names}, progress=not a.quiet)
+    rows += run_grid(run_on, run_ctrls, {k: v for k, v in settings.items() if k in names}, progress=not a.quiet)
     agg = aggregate(rows, avoidable)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -180,6 +209,7 @@ def main(argv=None) -> int:
            "cbf_reference": {"tracking_rms_m": list(CBF_REFERENCE["tracking_rms_m"]), "source": "issue 13"}}
     (out / "tradeoff.json").write_text(json.dumps(_round(doc), indent=1, sort_keys=True, allow_nan=False) + "\n")
     plot(agg, out / "tradeoff.png", CBF_REFERENCE)
+    (out / "tradeoff.md").write_text(format_markdown(_round(doc)))
     for c, per in agg.items():
         for s, v in per.items():
             print(f"{c:4s} {s:14s} track {v['tracking_rms_m']:.4f} m  clearance min {v['clearance_min_m']:.3f} "
