@@ -114,11 +114,13 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
 
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
     markers = {"vic": "o", "tj": "s", "vl": "^", "cbf": "D"}
-    for c, per in agg.items():
+    colors = {"vic": "C0", "tj": "C1", "vl": "C2", "cbf": "C3"}
+    for i, (c, per) in enumerate(sorted(agg.items(), key=lambda kv: (kv[0] != "vic", kv[0]))):
         pts = [(s, v) for s, v in _in_order(per) if v["tracking_rms_m"] is not None and v["clearance_mean_m"] is not None]
         xs = [v["tracking_rms_m"] for _, v in pts]
         ys = [v["clearance_mean_m"] for _, v in pts]
-        line, = ax.plot(xs, ys, marker=markers.get(c, "x"), lw=0.8, label=f"{c} (mean clearance)")
+        line, = ax.plot(xs, ys, marker=markers.get(c, "x"), lw=0.8, color=colors.get(c, f"C{4 + i}"),
+                        label=f"{c} (mean clearance)")
         ax.scatter(xs, [v["clearance_min_m"] for _, v in pts], marker=markers.get(c, "x"), facecolors="none",
                    edgecolors=line.get_color(), s=30, label=f"{c} (worst clearance)")
         for (s, v), x, y in zip(pts, xs, ys):
@@ -161,6 +163,9 @@ def format_markdown(doc: dict) -> str:
             f = (lambda x, d=3: "–" if x is None else f"{x:.{d}f}")
             lines.append(f"| {c} | {sname} | {f(v['tracking_rms_m'])} | {f(v['clearance_min_m'])} | "
                          f"{f(v['clearance_mean_m'])} | {v['contacts']} | {f(v['free_rms_m'], 4)} |")
+    lines += ["", "VL has no d̄_C (its activation is the d_m of (36)), so its rows with another d̄_C repeat its rows "
+              "without. Contacts count self contacts too. The QP-CBF filter's tracking (issue 13: RMS 0.007–0.06 m "
+              "on these motions) is drawn as a band in tradeoff.png until its controller is registered and runs here."]
     return "\n".join(lines) + "\n"
 
 
