@@ -32,11 +32,6 @@ def robot():
 
 
 @pytest.fixture(scope="module")
-def limits(robot):
-    return JointLimits.of_robot(robot)
-
-
-@pytest.fixture(scope="module")
 def x_home(robot):
     return robot.tool(robot.kinematics(robot.q_home_rad, np.zeros(robot.n))).x_m
 
@@ -192,10 +187,11 @@ def _within_limits(limits, qs, qds, qdds):
     assert np.all(np.abs(qdds) <= limits.a_max_rad_s2 + tol)
 
 
-def test_nobody_near_the_default_task_tracks_the_triangle_within_5_mm(robot, limits):
+def test_nobody_near_the_default_task_tracks_the_triangle_within_5_mm(robot):
     """Two full triangle cycles from the home pose at rest, nobody near: RMS <= 5 mm over the
     whole run (lead-in included), every command inside the arm's limits. The paper's task (the
     bare triangle at K_x = 10) on the same loop does not: its first vertex is 11.5 cm away."""
+    limits = JointLimits.of_robot(robot)
     err, _, qs, qds, qdds, _ = _loop(robot, limits, {}, 9.0)
     rms = float(np.sqrt(np.mean(err**2)))
     assert rms <= 0.005, rms
@@ -218,10 +214,11 @@ def _ball_in_and_out(x_home, t_in=2.0, t_out=5.0, move=1.0):
     return at
 
 
-def test_task_error_is_back_below_1_cm_within_1_s_of_the_person_leaving_the_buffer(robot, limits, x_home):
+def test_task_error_is_back_below_1_cm_within_1_s_of_the_person_leaving_the_buffer(robot, x_home):
     """A ball moves onto the tool's path (2 s), stays, and withdraws (5 s): the avoidance pushes
     the tool off by more than 5 cm; from 1 s after the ball has left d_C for good, the task error
     stays below 1 cm. The paper's K_x = 10 does not come back in time."""
+    limits = JointLimits.of_robot(robot)
     err, dist, qs, qds, qdds, p = _loop(robot, limits, {}, 8.0, _ball_in_and_out(x_home))
     inside = np.flatnonzero(dist <= p["dbar_C_m"])
     assert inside.size > 0 and err.max() > 0.05  # it did enter and did push the tool off
