@@ -20,7 +20,7 @@ The settings: ``paper`` is the task as the paper runs it (K_x = 10, B_x = 6.3246
 triangle whose first vertex is 11.5 cm from the tool, orientation rows at full weight, no
 posture); the others are the Cartesian task as ``serve`` and ``evaluate`` run it by default
 (lead-in, position first ``W_ori = 0``, posture ``K_null = 6.25``) at three stiffnesses, and
-with a 15 cm buffer (how much tracking a thinner buffer buys, at what clearance).
+with a 15 and a 10 cm buffer (how much tracking a thinner buffer buys, at what clearance).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ SETTINGS: dict[str, dict] = {
     "K50": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK},
     "K100": {"K_x": 100.0, "B_x": 20.0, **SERVE_TASK},
     "K50 d̄_C 0.15": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK, "dbar_C_m": 0.15},
+    "K50 d̄_C 0.10": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK, "dbar_C_m": 0.10},
 }
 FREE_MOTION = "stand_far"  # the control case: nobody within d̄_C
 DECIMALS = 6
