@@ -133,12 +133,14 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
         ax.axvline(2 * hi, color="0.5", ls=":", lw=0.9, label="2x its worst RMS (issue 13's bar)")
     ax.axhline(0.125, color="k", ls="--", lw=0.7)
     ax.set_xscale("log")
-    ax.set_ylim(bottom=0.0)
+    worst = [v["clearance_min_m"] for per in agg.values() for v in per.values() if v["clearance_min_m"] is not None]
+    ax.set_ylim(bottom=min([0.0] + worst) - 0.01)
+    ax.axhline(0.0, color="r", lw=0.6)  # below: contact
     ax.set_xlabel("tracking error, pooled RMS over the motions [m] (log)")
     ax.set_ylabel("closest approach to a person [m]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("clearance against tracking (avoidable motions a person enters; dashed: 0.5·d̄_C)", fontsize=9)
+    ax.set_title("clearance against tracking (avoidable motions a person enters; dashed: 0.5 x the default d̄_C)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
@@ -156,10 +158,10 @@ def format_markdown(doc: dict) -> str:
              "pooled RMS tracking error, worst and mean closest approach, contacts; *nobody near*: the RMS "
              f"on `{doc['free_motion']}`. Settings:", ""]
     for name, over in _in_order(doc["settings"]):
-        lines.append(f"- **{name}**: " + ", ".join(f"{k} = {v:g}" for k, v in over.items()))
+        lines.append(f"- **{name}**: " + ", ".join(f"{k} = {v:g}" for k, v in sorted(over.items())))
     lines += ["", "| controller | setting | track RMS [m] | worst clearance [m] | mean clearance [m] | contacts | nobody near RMS [m] |",
               "|---|---|---|---|---|---|---|"]
-    for c, per in doc["aggregate"].items():
+    for c, per in sorted(doc["aggregate"].items(), key=lambda kv: (kv[0] != "vic", kv[0])):
         for sname, v in _in_order(per):
             f = (lambda x, d=3: "–" if x is None else f"{x:.{d}f}")
             lines.append(f"| {c} | {sname} | {f(v['tracking_rms_m'])} | {f(v['clearance_min_m'])} | "
