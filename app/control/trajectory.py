@@ -4,7 +4,7 @@ the lead-in that starts a reference where the tool is (:class:`LeadIn`).
 Every edge of a :class:`Polygon` runs on a quintic time scaling, so the reference's velocity and
 acceleration are continuous and zero at the corners: a reference with velocity jumps at the
 corners (constant speed per edge) cannot be followed by an arm with bounded q̈ and costs ~16 mm
-RMS at K_x = 10 (measured; docs/evaluation/tradeoff.md). The Cartesian impedance (32) feeds the
+RMS at K_x = 10 (measured: 9 s from home, 1 kHz, nobody near). The Cartesian impedance (32) feeds the
 reference's velocity and acceleration forward, which is what keeps the error in the sub-millimetre
 range with nobody near (without the feed-forward: 72 mm RMS; velocity only: 20 mm).
 """
