@@ -5,7 +5,7 @@ Every edge of a :class:`Polygon` runs on a quintic time scaling, so the referenc
 acceleration are continuous and zero at the corners: a reference with velocity jumps at the
 corners (constant speed per edge) cannot be followed by an arm with bounded q̈ and costs ~16 mm
 RMS at K_x = 10 (measured: 9 s from home, 1 kHz, nobody near). The Cartesian impedance (32) feeds the
-reference's velocity and acceleration forward, which is what keeps the error in the sub-millimetre
+reference's velocity and acceleration forward, which is what keeps the error near a millimetre or below
 range with nobody near (without the feed-forward: 72 mm RMS; velocity only: 20 mm).
 """
 
