@@ -6,7 +6,7 @@ acceleration are continuous and zero at the corners: a reference with velocity j
 corners (constant speed per edge) cannot be followed by an arm with bounded q̈ and costs ~16 mm
 RMS at K_x = 10 (measured: 9 s from home, 1 kHz, nobody near). The Cartesian impedance (32) feeds the
 reference's velocity and acceleration forward, which is what keeps the error near a millimetre or below
-range with nobody near (without the feed-forward: 72 mm RMS; velocity only: 20 mm).
+with nobody near (1.2 mm at K_x = 10, 0.03 mm at 50; without the feed-forward: 72 mm RMS; velocity only: 20 mm).
 """
 
 from __future__ import annotations
