@@ -302,23 +302,27 @@ def orientation_weight(r, J_r):
 
 
 @njit(**_JIT)
-def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta):
+def cartesian_task(Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta,
+                   q_err, K_null):
     """``(qdd_o, xd)`` of the Cartesian impedance task (see app.control.tasks.CartesianImpedance);
-    the orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk)."""
+    the orientation rows weighted by ``beta`` (1 far from risk, 0 at full risk), the null space under
+    ``-B_null qd - K_null q_err`` (q_err = q - q_posture)."""
     n = qd.shape[0]
     qdd_o, xd = np.empty(n), np.empty(3)
     cartesian_task_into(qdd_o, xd, np.empty((6, n)), np.empty((6, 6)), np.empty(6),
-                        Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta)
+                        Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd, K_x, B_x, B_w, B_null, lam, beta,
+                        q_err, np.zeros(n), K_null)
     return qdd_o, xd
 
 
 @njit(**_JIT)
 def cartesian_task_into(qdd_o, xd, Jt, G, y, Jx6, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
-                        K_x, B_x, B_w, B_null, lam, beta):
+                        K_x, B_x, B_w, B_null, lam, beta, q, q_posture, K_null):
     """:func:`cartesian_task` into ``qdd_o`` (n,) and ``xd`` (3,); ``Jt`` (6, n), ``G`` (6, 6) and
-    ``y`` (6,) scratch. With the DLS inverse ``J⁺ = Jtᵀ G⁻¹``, ``G = Jt Jtᵀ + λ² I``:
-    ``J⁺ rhs + (I - J⁺ Jt)(-B_null q̇) = Jtᵀ G⁻¹ (rhs + B_null Jt q̇) - B_null q̇`` — one 6 x 6
-    Cholesky solve (G is SPD for λ > 0), no inverse and no n x n projector."""
+    ``y`` (6,) scratch. With the DLS inverse ``J⁺ = Jtᵀ G⁻¹``, ``G = Jt Jtᵀ + λ² I`` and the
+    null-space term ``z = -B_null q̇ - K_null (q - q_posture)``:
+    ``J⁺ rhs + (I - J⁺ Jt) z = Jtᵀ G⁻¹ (rhs - Jt z) + z`` — one 6 x 6 Cholesky solve (G is SPD
+    for λ > 0), no inverse and no n x n projector."""
     n = qd.shape[0]
     for i in range(3):
         v = 0.0
@@ -334,8 +338,8 @@ def cartesian_task_into(qdd_o, xd, Jt, G, y, Jx6, x, xd_ref, xdd_ref, x_ref, a_d
     for i in range(6):
         v = 0.0
         for k in range(n):
-            v += Jt[i, k] * qd[k]
-        y[i] += B_null * v
+            v += Jt[i, k] * (B_null * qd[k] + K_null * (q[k] - q_posture[k]))
+        y[i] += v  # rhs - Jt z
         for j in range(i + 1):
             g = 0.0
             for k in range(n):
@@ -366,7 +370,7 @@ def cartesian_task_into(qdd_o, xd, Jt, G, y, Jx6, x, xd_ref, xdd_ref, x_ref, a_d
         v = 0.0
         for i in range(6):
             v += Jt[i, k] * y[i]
-        qdd_o[k] = v - B_null * qd[k]
+        qdd_o[k] = v - B_null * qd[k] - K_null * (q[k] - q_posture[k])
 
 
 @njit(**_JIT)

@@ -219,7 +219,8 @@ def fused_vic_tick(
     else:
         cartesian_task_into(
             qdd_o, xd, Jt, G, y, Jx, x, xd_ref, xdd_ref, x_ref, a_drift, omega, alpha_drift, qd,
-            gains[0], gains[1], gains[2], gains[3], gains[4], orientation_weight(r[:m], J_r[:m]),
+            gains[0], gains[1], gains[2], gains[3], gains[4], gains[5] * orientation_weight(r[:m], J_r[:m]),
+            q, q_ref, gains[6],
         )
     if use_box:
         acceleration_box_into(lo, hi, blo, bhi, q, qd, dt, box_q_min, box_q_max, box_v_max, box_a_max)
