@@ -143,6 +143,7 @@ class ControlTick:
             controller.a_max = self.a_max
         if hasattr(controller, "limits"):
             controller.limits = limits
+        self._law_sees_obstacles = bool(getattr(controller, "uses_obstacles", False))  # the CBF filter's barrier rows
 
     @property
     def fused(self) -> bool:
@@ -167,7 +168,7 @@ class ControlTick:
             terms = self.task.terms if compiled else getattr(self.task, "terms_numpy", self.task.terms)
             task = terms(self.robot, kin, tool, t_s, orientation_weight(risk), speed_scale)
             law = self.controller.compute if compiled else getattr(self.controller, "compute_numpy", self.controller.compute)
-            out = law(risk, kin, task, dt_s)
+            out = law(risk, kin, task, dt_s, obstacles) if self._law_sees_obstacles else law(risk, kin, task, dt_s)
             if not np.isfinite(out.qdd_rad_s2 @ out.qdd_rad_s2):
                 raise NonFiniteError("controller produced a non-finite acceleration")
             ssm = None

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.control.baselines import TransposeJacobian, VelocityLevel
+from app.control.cbf import CBFFilter
 from app.control.impedance import VirtualImpedance
 from app.control.tasks import CartesianImpedance, JointImpedance
 from app.control.tick import ControlTick
@@ -17,7 +18,8 @@ from app.control.trajectory import triangle
 from app.runtime import params as P
 
 TASK_KEYS = ("task", "K_x", "B_x", "K_q", "B_q")
-CONTROLLER_KEYS = ("controller", "k_r", "b_r", "sigma_thre", "psi", "qd_thre_rad_s", "K_x", "B_x")
+CONTROLLER_KEYS = ("controller", "k_r", "b_r", "sigma_thre", "psi", "qd_thre_rad_s", "K_x", "B_x",
+                   "cbf_alpha", "cbf_margin_m", "cbf_K", "task")  # cbf: the task chooses its QP's tasks
 
 
 def _key(p: dict, names) -> tuple:
@@ -51,8 +53,9 @@ class ControllerFactory:
             return CartesianImpedance(triangle(x0, size_m=0.2, edge_time_s=1.5), K_x=p["K_x"], B_x=p["B_x"])
         return JointImpedance(self.home_q, K_q=p["K_q"], B_q=p["B_q"])
 
-    @staticmethod
-    def _make_controller(p):
+    def _make_controller(self, p):
+        if p["controller"] == "cbf":
+            return CBFFilter(self.robot, P.cbf_params(p), self.home_q, track_tool=p["task"] == "triangle")
         if p["controller"] == "vic":
             return VirtualImpedance(P.vic_params(p))
         if p["controller"] == "tj":

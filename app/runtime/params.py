@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.control.cbf import CBF_RANGES, CBFParams
 from app.control.impedance import VICParams
 from app.control.ssm import HUMAN_SPEEDS, SSMParams
 from app.errors import ParamError
@@ -20,7 +21,7 @@ from app.ranges import RANGES
 from app.risk.shaping import PHI_PRESETS, PSI_PRESETS
 from app.risk.space import RiskParams
 
-CONTROLLERS = ("vic", "tj", "vl")
+CONTROLLERS = ("vic", "tj", "vl", "cbf")
 TASKS = ("triangle", "hold")
 
 
@@ -37,7 +38,7 @@ class Spec:
 
 
 SPECS: dict[str, Spec] = {
-    "controller": Spec("choice", "vic", choices=CONTROLLERS, help="vic: the paper's law (22); tj: transpose-Jacobian (34); vl: velocity level (35)"),
+    "controller": Spec("choice", "vic", choices=CONTROLLERS, help="vic: the paper's law (22); tj: transpose-Jacobian (34); vl: velocity level (35); cbf: control-barrier QP safety filter (pink + daqp; not in the paper)"),
     "task": Spec("choice", "triangle", choices=TASKS, help="triangle: Exp. 1 Cartesian impedance on a triangle; hold: joint impedance at the home pose"),
     "sigma_thre": Spec("float", 0.01, *RANGES["sigma_thre"].tune, unit="", log=True, help="boundary-layer thickness on the singular values of J (21); paper 0.01"),
     "k_r": Spec("float", 400.0, *RANGES["k_r"].tune, unit="1/s^2", log=True,
@@ -54,6 +55,12 @@ SPECS: dict[str, Spec] = {
     "B_x": Spec("float", 6.3246, 0.01, 1e3, unit="1/s", help="Cartesian task damping (critically damped with K_x = 10)"),
     "K_q": Spec("float", 25.0, 0.0, 1e4, unit="1/s^2", help="joint task stiffness (task 'hold')"),
     "B_q": Spec("float", 10.0, 0.01, 1e3, unit="1/s", help="joint task damping (task 'hold')"),
+    "cbf_alpha": Spec("float", CBFParams.alpha_1_s, *CBF_RANGES["alpha_1_s"].tune, unit="1/s", log=True,
+                      help="cbf: barrier gain alpha, the approach rate allowed per metre of clearance above the margin (dh/dt >= -alpha h)"),
+    "cbf_margin_m": Spec("float", CBFParams.margin_m, *CBF_RANGES["margin_m"].tune, unit="m",
+                         help="cbf: clearance the barrier keeps from people, h = d - margin"),
+    "cbf_K": Spec("float", CBFParams.K_1_s, *CBF_RANGES["K_1_s"].tune, unit="1/s", log=True,
+                  help="cbf: task velocity gain (tool position error to velocity, with the reference velocity fed forward)"),
     "ssm": Spec("bool", True, help="speed and separation monitoring (ISO/TS 15066 5.5.4): slow the task as the protective separation margin shrinks"),
     "ssm_reaction_s": Spec("float", 0.1, *RANGES["reaction_s"].tune, unit="s", help="SSM: reaction time T_r (sensor frame + filter + loop)"),
     "ssm_uncertainty_m": Spec("float", 0.05, *RANGES["uncertainty_m"].tune, unit="m", help="SSM: C + Z_d + Z_r (intrusion and position uncertainties)"),
@@ -103,6 +110,7 @@ def apply_changes(current: dict, changes: dict) -> dict:
         new[name] = validate_one(name, value)
     risk_params(new)  # cross-checks by the owners of the maths
     vic_params(new)
+    cbf_params(new)
     ssm_params(new)
     return new
 
@@ -127,6 +135,10 @@ def risk_params(p: dict) -> RiskParams:
 
 def vic_params(p: dict) -> VICParams:
     return VICParams(k_r=p["k_r"], b_r=p["b_r"], sigma_thre=p["sigma_thre"], psi=p["psi"], qd_thre_rad_s=p["qd_thre_rad_s"])
+
+
+def cbf_params(p: dict) -> CBFParams:
+    return CBFParams(alpha_1_s=p["cbf_alpha"], margin_m=p["cbf_margin_m"], K_1_s=p["cbf_K"])
 
 
 def ssm_params(p: dict) -> SSMParams | None:
