@@ -47,13 +47,20 @@ def standard_scene(robot: RobotModel):
 
 
 def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: float = 5e-5, warmup: int = 200,
-              bounded: bool = True) -> dict:
+              bounded: bool = True, controller: str = "vic") -> dict:
     """``engine``: a Backend or its name. ``bounded``: the engine's tick (joint-limit box with
-    prioritised saturation, and SSM); otherwise the paper's law with the uniform acceleration bound."""
+    prioritised saturation, and SSM); otherwise the paper's law with the uniform acceleration bound.
+    ``controller="cbf"``: the control-barrier QP filter (app.control.cbf, not in the paper) in the
+    engine's bounded tick at the loop's 1 kHz (``dt_s`` 1 ms), the "cbf tick" line."""
     backend = Backend.parse(engine)
     robot = RobotModel()
     q, obstacles, task = standard_scene(robot)
     vic = VirtualImpedance(VICParams())
+    if controller == "cbf":
+        from app.control.cbf import CBFFilter
+
+        vic = CBFFilter(robot, q_home_rad=q)
+        dt_s = 1e-3
     if bounded:
         tick = ControlTick(robot, vic, task, RiskParams(), limits=JointLimits.of_robot(robot), ssm=SSMParams(),
                            backend=backend)
@@ -83,7 +90,7 @@ def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: f
     samples = max(1, (ticks + 96) // 97)
     med = float(np.median(us))
     return {
-        "engine": backend.value,
+        "engine": backend.value if controller == "vic" else f"{controller} tick",
         "mode": "bounded+ssm" if bounded else "paper",
         "ticks": int(ticks),
         "median_us": med,
@@ -91,6 +98,7 @@ def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: f
         "max_us": float(us.max()),
         "ticks_per_s": 1e6 / med,
         "meets_20kHz": bool(med <= PAPER_TICK_US),
+        "controller": controller,
         "obstacle_capsules": obstacles.count,
         "pairs": {"cartesian": int(st.d_cart_m.size), "joint_limit": int(st.d_joint_rad.size)},
         "mean_active_rows": {k: v / samples for k, v in sorted(rows.items())},
@@ -100,9 +108,11 @@ def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: f
 def format_report(results: list[dict]) -> str:
     lines = [f"{'engine':8s} {'mode':12s} {'median':>9s} {'p99':>9s} {'ticks/s':>10s}  20 kHz?"]
     for r in results:
+        fits = "yes" if r["meets_20kHz"] else "no"
+        if r.get("controller", "vic") != "vic":  # not the paper's law: it runs on the 1 kHz loop
+            fits += f" (1 kHz: {'yes' if r['median_us'] <= 1000.0 else 'no'})"
         lines.append(
-            f"{r['engine']:8s} {r['mode']:12s} {r['median_us']:7.1f}us {r['p99_us']:7.1f}us {r['ticks_per_s']:10.0f}  "
-            f"{'yes' if r['meets_20kHz'] else 'no'}"
+            f"{r['engine']:8s} {r['mode']:12s} {r['median_us']:7.1f}us {r['p99_us']:7.1f}us {r['ticks_per_s']:10.0f}  {fits}"
         )
     r0 = results[0]
     lines.append(

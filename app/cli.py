@@ -31,7 +31,8 @@ def _cmd_bench(args) -> int:
         return _cmd_bench_loop(args)
     from app.bench import format_report, run_bench
 
-    results = [run_bench("numba", ticks=args.ticks), run_bench("numba", ticks=args.ticks, bounded=False)]
+    results = [run_bench("numba", ticks=args.ticks), run_bench("numba", ticks=args.ticks, bounded=False),
+               run_bench("numba", ticks=max(200, args.ticks // 10), controller="cbf")]  # the "cbf tick" line
     if not args.fast_only:
         results.append(run_bench("numpy", ticks=max(200, args.ticks // 20)))
         results.append(run_bench("coal", ticks=max(100, args.ticks // 100)))
@@ -256,11 +257,14 @@ def _write_report(report: dict, path):
 
 
 def _add_engine_args(p, default_source="sim:exp2"):
+    from app.runtime.params import CONTROLLERS
+
     p.add_argument("--source", default=default_source,
                    help="skeleton source: sim:NAME (simulated person, see GET /api/scenarios), file:PATH.ndjson, "
                         "udp:HOST:PORT (skel/1 datagrams) or osc:HOST:PORT (KinectV2-OSC); default %(default)s")
     p.add_argument("--task", choices=("triangle", "hold"), help="original controller: Exp. 1 triangle or hold the home pose")
-    p.add_argument("--controller", choices=("vic", "tj", "vl"), help="vic (the paper), tj (34) or vl (35)")
+    p.add_argument("--controller", choices=CONTROLLERS,
+                   help="vic (the paper), tj (34), vl (35) or cbf (a control-barrier QP safety filter, not in the paper)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="any parameter of GET /api/params, repeatable")
     p.add_argument("--rate", type=float, default=1000.0, help="control loop rate [Hz] (default %(default)s; the paper: 20000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated person's sensor noise")
@@ -330,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.set_defaults(fn=_cmd_bench)
     ev = sub.add_parser("evaluate", help="safety battery: every human motion x controller headless (DIR/summary.json|md, clearance.png)")
     ev.add_argument("--motions", metavar="DIR", help="folder of NAME.ndjson skel/1 motions (default: the built-in library)")
-    ev.add_argument("--controllers", metavar="LIST", help="comma-separated, e.g. vic,tj,vl (default: every controller)")
+    ev.add_argument("--controllers", metavar="LIST", help="comma-separated, e.g. vic,tj,vl,cbf (default: every controller)")
     ev.add_argument("--task", choices=("triangle", "hold"), default="triangle", help="original controller (default %(default)s)")
     ev.add_argument("--set", action="append", metavar="NAME=VALUE", help="any parameter of GET /api/params, repeatable")
     ev.add_argument("--jobs", type=int, default=1, help="motions run in N parallel processes (same results; default 1)")

@@ -20,7 +20,10 @@ Outputs in ``--out DIR``:
   line, unavoidable motions marked.
 
 The controller set is :data:`app.runtime.params.CONTROLLERS` (open-ended: a new controller
-registered there is evaluated too).
+registered there is evaluated too): the paper's VIC, its baselines TJ (34) and VL (35), and cbf, a
+control-barrier QP safety filter that is not in the paper (app.control.cbf); cbf rows also carry
+``cbf_infeasible_ticks`` (ticks its QP fell back to the "get no closer" relaxation). The summary
+ends with the controllers side by side (contacts, clearance, tracking error RMS, speed ratio).
 """
 
 from __future__ import annotations
@@ -52,6 +55,14 @@ MD_COLUMNS = (
     ("min_ssm_margin_m", "min SSM [m]", "{:.3f}"),
     ("saturated_ticks", "sat ticks", "{:d}"),
     ("streamer_clipped_steps", "clipped", "{:d}"),
+    ("cbf_infeasible_ticks", "QP relaxed", "{:d}"),
+)
+#: the side-by-side tables (one per metric: motions x controllers)
+SIDE_BY_SIDE = (
+    ("collisions", "contacts", "{:d}"),
+    ("min_distance_m", "clearance [m]", "{:.3f}"),
+    ("tracking_error_rms_m", "tracking error RMS [m]", "{:.3f}"),
+    ("max_joint_speed_ratio", "speed ratio q̇/q̇max", "{:.2f}"),
 )
 
 
@@ -89,6 +100,9 @@ def run_motion(motion, controller: str, task: str, overrides: dict | None = None
         d = float("nan") if s is None or not math.isfinite(s[0]) else float(s[0])
         cs.append(d)
     report = dict(eng.report())
+    ctrl = eng._tick.controller  # the run's one controller (no parameter changes in a headless run)
+    if hasattr(ctrl, "infeasible_ticks"):  # cbf: ticks its QP answered with the "get no closer" relaxation
+        report["cbf_infeasible_ticks"] = int(ctrl.infeasible_ticks)
     if getattr(motion, "rejected_lines", 0):
         report["rejected_frames"] = int(report.get("rejected_frames", 0)) + int(motion.rejected_lines)
     return RunResult(motion.name, controller, report, np.array(ts), np.array(cs))
@@ -281,6 +295,7 @@ def format_markdown(s: dict) -> str:
                  "≥0.5" if best is not None and best >= 0.5 else _fmt(best, "{:.3f}"), r["controller"]]
         cells += [_fmt(r.get(k), spec) for k, _, spec in MD_COLUMNS] + [goal]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += format_side_by_side(s)
     lines += ["", "## Totals", ""]
     for c, t in s["totals"].items():
         if c == "vic_clearance_at_least_best_other":
@@ -299,6 +314,21 @@ def format_markdown(s: dict) -> str:
                      f"*{verdict}*: {m['avoidability_reason']}; best possible clearance (coarse DP estimate) "
                      f"{_fmt(m['avoidability_best_clearance_m'], '{:.3f}')} m.")
     return "\n".join(lines) + "\n"
+
+
+def format_side_by_side(s: dict) -> list[str]:
+    """The controllers side by side: one table per metric of :data:`SIDE_BY_SIDE`, a row per
+    motion, a column per controller (cbf is not in the paper; see app.control.cbf)."""
+    ctrls = s["controllers"]
+    by = {(r["motion"], r["controller"]): r for r in s["rows"]}
+    lines = ["", "## Controllers side by side", ""]
+    for key, label, spec in SIDE_BY_SIDE:
+        lines += [f"**{label}**", "", "| motion | " + " | ".join(ctrls) + " |", "|" + "|".join("---" for _ in range(len(ctrls) + 1)) + "|"]
+        for m in s["motions"]:
+            cells = [_fmt(by.get((m["name"], c), {}).get(key), spec) for c in ctrls]
+            lines.append(f"| {m['name']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def plot_clearance(result: dict, path) -> None:

@@ -243,3 +243,26 @@ def test_record_then_replay_with_cbf_is_bit_for_bit(tmp_path):
     assert res.identical and res.states_compared > 10
     what_if = replay(path, {"controller": "vic"})
     assert what_if.max_state_diff_rad > 0
+
+
+def test_evaluate_scores_cbf_beside_the_others(tmp_path):
+    """The default controller set includes cbf; its rows carry the relaxation counter and the
+    summary shows every controller side by side."""
+    import json
+
+    from app.evaluate import evaluate, parse_controllers, write_outputs
+    from app.sim.motions import builtin_motion
+
+    assert parse_controllers(None) == ["vic", "tj", "vl", "cbf"]
+    res = evaluate([builtin_motion("jab_1ms").cut(1.2)], ["vic", "cbf"], "triangle", {}, progress=False)
+    paths = write_outputs(res, tmp_path)
+    rows = {r["controller"]: r for r in json.loads(paths["json"].read_text())["rows"]}
+    assert rows["cbf"]["cbf_infeasible_ticks"] >= 0 and "cbf_infeasible_ticks" not in rows["vic"]
+    assert rows["cbf"]["ticks"] == 1201 and rows["cbf"]["collisions"] == 0
+    md = paths["md"].read_text()
+    side = md[md.index("## Controllers side by side"):]
+    for label in ("contacts", "clearance", "tracking error RMS", "speed ratio"):
+        assert f"**{label}" in side
+    assert "| motion | vic | cbf |" in side
+    clr = rows["cbf"]["min_distance_m"]
+    assert f"| jab_1ms | {rows['vic']['min_distance_m']:.3f} | {clr:.3f} |" in side

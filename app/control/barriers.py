@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.geometry._kernels import segment_distances_numba
+from app.geometry.distance import segment_distances
 from app.geometry.vec import cross, rowdot
 
 
@@ -109,7 +109,7 @@ class CapsuleBarriers:
         P1 = np.concatenate([rb, obstacles.b_m])
         R = np.concatenate([self.robot.capsules.radius_m, obstacles.radius_m])
         ia, ib = tab.ia[keep], tab.ib[keep]
-        dist = segment_distances_numba(P0[ia], P1[ia], R[ia], P0[ib], P1[ib], R[ib])
+        dist = segment_distances(P0[ia], P1[ia], R[ia], P0[ib], P1[ib], R[ib])
         nh, xa, xb = dist.n_ab, dist.x_a, dist.x_b
         JW = kin.J_world
         # n̂ᵀ J_p(x) = n̂ᵀ(J_v + ω × x) rows = [n̂, x × n̂] J_world on the links that carry x

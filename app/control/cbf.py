@@ -51,16 +51,19 @@ task part is zero.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import daqp
 import numpy as np
 import pinocchio as pin
 
 from app import ranges
-from app.control.barriers import BarrierRows
 from app.control.impedance import ControlOutput, active_svd, saturation_of
 from app.control.limits import bound_command
 from app.control.regions import classify
+
+if TYPE_CHECKING:
+    from app.control.barriers import BarrierRows
 
 #: the tunable ranges of :class:`CBFParams` (app.runtime.params reads them from here)
 CBF_RANGES = {
