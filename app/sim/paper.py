@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from app.control.baselines import TransposeJacobian, VelocityLevel
+from app.control.cbf import CBFFilter
 from app.control.impedance import VICParams, VirtualImpedance
 from app.control.regions import REGION_INDEX, REGIONS
 from app.control.tasks import CartesianImpedance, JointImpedance
@@ -39,6 +40,8 @@ DT_S = 5e-5  # 20 kHz (§4.1)
 K_X, B_X = 10.0, 6.3246  # Cartesian impedance gains the paper states for §4.2 (critically damped)
 BANDWIDTH_RAD_S = 2 * np.pi * 100.0  # 100 Hz, critically damped (§4.1)
 S_P, S_BO = REGION_INDEX["S_p"], REGION_INDEX["S_Bo"]
+CBF_LABEL = "cbf (not in the paper)"  # sim3's extra curve: the control-barrier QP filter, app.control.cbf
+CBF_DT_S = 1e-3  # it runs on the live loop's 1 kHz (a velocity-level QP; 20 kHz would only repeat it)
 
 
 @dataclass(frozen=True)
@@ -284,7 +287,8 @@ def _plot_sim2(extra, out: Path) -> list[Path]:
 
 # ----------------------------------------------------------------------------------- sim 3
 def sim3(robot: RobotModel | None = None, duration_s: float = 3.0, k_r: float | None = None, b_r: float | None = None) -> tuple[dict, dict]:
-    """Fig. 7: VIC vs transpose-Jacobian (34) vs velocity-level (35), a ball near the tool.
+    """Fig. 7: VIC vs transpose-Jacobian (34) vs velocity-level (35), a ball near the tool, and
+    the extra ``CBF_LABEL`` run (not in the paper: app.control.cbf, at 1 kHz).
 
     The tool's reference runs along a straight line through the ball's centre and back (quintic
     timing); all three start from the same pose at rest at the line's start, outside the buffer
@@ -306,11 +310,12 @@ def sim3(robot: RobotModel | None = None, duration_s: float = 3.0, k_r: float | 
         "VIC": VirtualImpedance(VICParams(k_r=k_r, b_r=b_r, sigma_thre=1e-2)),
         "TJ": TransposeJacobian(k_r=k_r, b_r=b_r, K_x=K_x, B_x=B_x),
         "VL": VelocityLevel(d_m=0.15, n_exp=7, v0=1.0, K_x=K_x),
+        CBF_LABEL: CBFFilter(robot, q_home_rad=q0),  # not in the paper: a modern baseline beside (34), (35)
     }
     dt = DT_S
     out, extra = {}, {}
     for name, ctrl in controllers.items():
-        run = _run(robot, ctrl, task, rp, obstacles, q0, duration_s, dt_s=dt)
+        run = _run(robot, ctrl, task, rp, obstacles, q0, duration_s, dt_s=CBF_DT_S if name == CBF_LABEL else dt)
         tr = run.trace
         out[name] = {
             "min_distance_m": float(np.nanmin(tr["min_obstacle_distance_m"])),
@@ -324,6 +329,11 @@ def sim3(robot: RobotModel | None = None, duration_s: float = 3.0, k_r: float | 
     out["note_lambda_36"] = (
         f"with (36) as printed (d_m = 15 cm, n = 7), lambda(34.67 cm) = {vl.lam(rp.dbar_C_m):.4f}, not the 0.15 the "
         f"paper states; lambda = 0.15 is reached at {0.15 / 0.15 ** (1 / 7) * 100:.2f} cm. The paper's values are kept."
+    )
+    out["note_cbf"] = (
+        f"'{CBF_LABEL}': a control-barrier QP safety filter (pink + daqp, margin "
+        f"{controllers[CBF_LABEL].params.margin_m:g} m, at 1 kHz) shown beside the paper's baselines; the paper's claims "
+        "below compare VIC, TJ and VL only."
     )
     v, t, l = out["VIC"], out["TJ"], out["VL"]
     out["claims"] = {
@@ -347,14 +357,15 @@ def _plot_sim3(extra, out: Path) -> list[Path]:
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     for name, run in extra.items():
         tr = run.trace
-        axes[0].plot(tr["t_s"], tr["min_obstacle_distance_m"] * 100, label=name)
-        axes[1].plot(tr["t_s"], tr["r_plus_norm"], label=name)
-        axes[2].plot(tr["t_s"], tr["tracking_error_m"] * 100, label=name)
+        ls = "--" if name == CBF_LABEL else "-"  # the extra curve, not in the paper
+        axes[0].plot(tr["t_s"], tr["min_obstacle_distance_m"] * 100, ls=ls, label=name)
+        axes[1].plot(tr["t_s"], tr["r_plus_norm"], ls=ls, label=name)
+        axes[2].plot(tr["t_s"], tr["tracking_error_m"] * 100, ls=ls, label=name)
     for ax, lab in zip(axes, ("closest distance [cm]", "||r+||", "tracking error [cm]")):
         ax.set_ylabel(lab)
         ax.legend(fontsize=8)
     axes[-1].set_xlabel("t [s]")
-    fig.suptitle("Simulation 3 (Fig. 7): VIC vs TJ (34) vs VL (35)")
+    fig.suptitle(f"Simulation 3 (Fig. 7): VIC vs TJ (34) vs VL (35); dashed: {CBF_LABEL}")
     return [_save(fig, out / "sim3.png")]
 
 
