@@ -25,11 +25,6 @@ def robot():
     return RobotModel()
 
 
-@pytest.fixture(scope="module")
-def limits(robot):
-    return JointLimits.of_robot(robot)
-
-
 def _scene(robot, seed):
     """A random pose and three random moving capsules within reach (a forearm, a head, a hand)."""
     rng = np.random.default_rng(seed)
@@ -128,7 +123,8 @@ def _closed_loop(robot, limits, obstacles_at, seconds, **changes):
     return tick, {k: (v if k == "box" else np.array(v)) for k, v in out.items()}
 
 
-def test_a_person_walking_in_is_kept_outside_the_margin(robot, limits):
+def test_a_person_walking_in_is_kept_outside_the_margin(robot):
+    limits = JointLimits.of_robot(robot)
     walk = _walking_torso()
     home = robot.capsules_world(robot.kinematics(robot.q_home_rad, np.zeros(robot.n)))
     stop = walk(10.0)
@@ -147,16 +143,18 @@ def test_a_person_walking_in_is_kept_outside_the_margin(robot, limits):
         assert np.all(qdd >= lo - 1e-9) and np.all(qdd <= hi + 1e-9)
 
 
-def test_nobody_near_tracks_the_triangle(robot, limits):
+def test_nobody_near_tracks_the_triangle(robot):
     """With nobody near the filter is the task: after the start (the triangle's first vertex is
     11.5 cm from the home tool point) the error stays below a millimetre."""
+    limits = JointLimits.of_robot(robot)
     tick, run = _closed_loop(robot, limits, lambda t: ObstacleCapsules.empty(), 4.5)
     assert run["err"][0] > 0.1
     steady = run["err"][1000:]
     assert np.sqrt(np.mean(steady**2)) < 1e-3 and steady.max() < 2e-3
 
 
-def test_two_runs_are_identical(robot, limits):
+def test_two_runs_are_identical(robot):
+    limits = JointLimits.of_robot(robot)
     walk = _walking_torso(v_m_s=1.5)
     _, a = _closed_loop(robot, limits, walk, 1.2)
     _, b = _closed_loop(robot, limits, walk, 1.2)
@@ -164,10 +162,11 @@ def test_two_runs_are_identical(robot, limits):
     np.testing.assert_array_equal(a["qdd"], b["qdd"])
 
 
-def test_infeasible_qp_falls_back_to_get_no_closer_and_is_counted(robot, limits):
+def test_infeasible_qp_falls_back_to_get_no_closer_and_is_counted(robot):
     """A capsule closing on the hand at 30 m/s: no joint speed can meet ḣ >= -α h. The filter
     answers the relaxation (task dropped, the escape rows as J_d q̇ >= 0, the arm's speed
     limits kept), counts it, and the command still moves the hand away."""
+    limits = JointLimits.of_robot(robot)
     ctrl = CBFFilter(robot, CBFParams(), robot.q_home_rad, limits=limits)
     q = robot.q_home_rad
     kin = robot.kinematics(q, np.zeros(robot.n))
@@ -199,7 +198,8 @@ def test_infeasible_qp_falls_back_to_get_no_closer_and_is_counted(robot, limits)
     assert ctrl.infeasible_ticks == 2
 
 
-def test_feasible_solution_meets_every_barrier_row(robot, limits):
+def test_feasible_solution_meets_every_barrier_row(robot):
+    limits = JointLimits.of_robot(robot)
     ctrl = CBFFilter(robot, CBFParams(), robot.q_home_rad, limits=limits)
     for seed in range(4):
         q, obs = _scene(robot, seed)
@@ -225,7 +225,8 @@ def test_cbf_is_a_controller_choice_with_validated_params():
     assert "cbf" in P.describe()["controller"]["choices"]
 
 
-def test_hold_task_holds_the_home_pose(robot, limits):
+def test_hold_task_holds_the_home_pose(robot):
+    limits = JointLimits.of_robot(robot)
     tick, run = _closed_loop(robot, limits, lambda t: ObstacleCapsules.empty(), 0.5, task="hold")
     np.testing.assert_allclose(run["q"][-1], robot.q_home_rad, atol=1e-9)
 

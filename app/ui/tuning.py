@@ -144,7 +144,8 @@ class TuningPanel:
             self.task_zeta = gui.add_html(self._task_zeta_html(p))
         with gui.add_folder("Controller"):
             self._dropdown("controller", "controller", p, S["controller"].choices,
-                           hint="vic: the paper's law (22) · tj: transpose Jacobian (34) · vl: velocity level (35)")
+                           hint="vic: the paper's law (22) · tj: transpose Jacobian (34) · vl: velocity level (35) · "
+                                "cbf: control-barrier QP safety filter (not in the paper)")
             self._dropdown("task", "task", p, S["task"].choices,
                            hint="triangle: Exp. 1 Cartesian impedance · hold: joint impedance at home")
             b = gui.add_button("paper defaults", hint="every parameter back to the paper's §4.3 values (controller and task kept)")
