@@ -5,14 +5,14 @@ functions (pink, mink, OSCBF); this is one on the same arm, task, capsules and p
 
 .. math::
 
-    \dot q_{cmd} = \arg\min_{v}\; \tfrac12\|W_x(J_{tool} v - \dot x_{ff})\|^2
-                   + \tfrac12 w_q\|v - K_q(q_{home} - q)\|^2 + \epsilon\|v\|^2
+    \dot q_{cmd} = \arg\min_{v}\; \tfrac12\|W_x(J_{tool} v + K e_x)\|^2
+                   + \tfrac12 w_q^2\|v + K (q - q_{home})\|^2 + \tfrac12\epsilon\|v\|^2
 
     \text{s.t.}\quad J_{d,i}\, v \ge -\alpha\,(d_i - \mathrm{margin}) - \hat n_i^T v_{obs,i}
-    \quad \text{(every movable capsule pair, app.control.barriers)}
+    \quad \text{(every pair with movable geometry, app.control.barriers)}
 
-    \qquad q_{min} \le q + \tfrac{T}{2}... \text{(pink's ConfigurationLimit)},\quad |v| \le \dot q_{max}
-    \text{ (pink's VelocityLimit)}
+    \qquad \tfrac12 (q_{min} - q) \le T v \le \tfrac12 (q_{max} - q) \;\text{(pink's ConfigurationLimit)},
+    \quad |v| \le \dot q_{max} \;\text{(pink's VelocityLimit)}
 
 Cost: pink's ``FrameTask`` on the tool frame (position only, cost 1 /m; its target is the task's
 reference ``x_r`` shifted by ``ẋ_r / K`` so that its proportional law ``v = K (x_target - x)``
@@ -22,12 +22,14 @@ task's pure damping) and a low-weight ``PostureTask`` toward the home pose (cost
 ``POSTURE_COST`` /rad: the null space). With the ``hold`` task, the posture task alone at cost 1.
 pink's gain is ``K T`` (T: the tick; pink's tasks close that fraction of their error per step).
 
-The QP is built with :func:`pink.build_ik` (tasks and pink's configuration and velocity limits,
-in pink's displacement ``Δq = T v``), rewritten in velocity (``v = Δq / T``, every inequality row
-normalised) and the barrier rows stacked under pink's; solved by daqp directly
-(``daqp.solve``). The barrier rows are our own, not ``pink.barriers``: pink's barriers are
-functions of ``q`` only (``J_h Δq/T + α h(q) >= 0``), with no term for an obstacle that moves on
-its own; ours carry ``n̂ᵀ v_obs`` (the person's filtered velocity) and use the risk space's own
+The QP is assembled from pink's own task matrices and limits — each task's ``compute_jacobian``
+and ``compute_error`` (pink's objective ``½||W(J Δq + g e)||²`` with gain ``g = K T``), written in
+velocity ``v = Δq / T``, and the ``G Δq <= h`` rows of pink's ConfigurationLimit and VelocityLimit
+as ``G v <= h / T`` — and solved by daqp directly (``daqp.solve``; :func:`pink.solve_ik` would do
+the same through qpsolvers, with ~3x the Python overhead per tick). The barrier rows, normalised
+to unit rows, are stacked under pink's. They are our own, not ``pink.barriers``: pink's barriers
+are functions of ``q`` only (``J_h Δq/T + α h(q) >= 0``), with no term for an obstacle that moves
+on its own; ours carry ``n̂ᵀ v_obs`` (the person's filtered velocity) and use the risk space's own
 capsule distances (the same compiled distance kernel, the same pair table).
 
 Infeasible QP (the person closes faster than the limits let the arm retreat, or a row no joint
@@ -38,9 +40,11 @@ squares miss of the escape the full rows asked for, ``½ Σ (J_d,i v - b_i)²`` 
 ``ε||v||²``). :attr:`CBFFilter.infeasible_ticks` counts them (observation only: it never changes a
 command; evaluate reports it as ``cbf_infeasible_ticks``).
 
-Rate: the QP runs every tick (no hold): it is a pure function of the tick's inputs like the other
-controllers, so runs and replays stay deterministic bit for bit; on the 1 kHz loop it costs
-~0.1-0.2 ms (``riskspace bench``: the "cbf tick" line).
+Rate: the QP runs every tick (no hold) at the loop's rate (1 kHz by default): it is a pure function
+of the tick's inputs like the other controllers, so runs and replays stay deterministic bit for
+bit (a held command would be state that a recording starting mid-run cannot reproduce). Its cost
+is the "cbf tick" line of ``riskspace bench`` (the whole bounded tick at 1 kHz, on the standard
+scene: 19 human capsules, 63 barrier rows); it fits the 1 ms period, not the paper's 20 kHz.
 
 Output: ``q̈ = (q̇_cmd − q̇)/T``, the velocity servo VL uses, bounded by the engine's joint-limit
 box (app.control.limits). The QP has already put safety first, so the whole command is the
