@@ -71,7 +71,10 @@ def register_controller(name: str, label: str | None = None, color: str | None =
     if name in _PAPER_CONTROLLERS:
         raise ValueError(f"{name} is one of the paper's controllers")
     k = len(_extra_controllers) % len(_EXTRA_COLORS)
-    style = CurveStyle(color or _EXTRA_COLORS[k], linestyle or _EXTRA_DASHES[k], f"{label or name} (not in the paper)")
+    text = label or name
+    if "not in the paper" not in text:
+        text = f"{text} (not in the paper)"
+    style = CurveStyle(color or _EXTRA_COLORS[k], linestyle or _EXTRA_DASHES[k], text)
     _extra_controllers[name] = style
     return style
 
