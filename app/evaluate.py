@@ -99,10 +99,7 @@ def run_motion(motion, controller: str, task: str, overrides: dict | None = None
         ts.append(eng.k * eng.dt_s)
         d = float("nan") if s is None or not math.isfinite(s[0]) else float(s[0])
         cs.append(d)
-    report = dict(eng.report())
-    ctrl = eng._tick.controller  # the run's one controller (no parameter changes in a headless run)
-    if hasattr(ctrl, "infeasible_ticks"):  # cbf: ticks its QP answered with the "get no closer" relaxation
-        report["cbf_infeasible_ticks"] = int(ctrl.infeasible_ticks)
+    report = dict(eng.report())  # cbf runs: with cbf_infeasible_ticks (app.runtime.engine.Engine.report)
     if getattr(motion, "rejected_lines", 0):
         report["rejected_frames"] = int(report.get("rejected_frames", 0)) + int(motion.rejected_lines)
     return RunResult(motion.name, controller, report, np.array(ts), np.array(cs))

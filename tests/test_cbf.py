@@ -144,11 +144,11 @@ def test_a_person_walking_in_is_kept_outside_the_margin(robot):
 
 
 def test_nobody_near_tracks_the_triangle(robot):
-    """With nobody near the filter is the task: after the start (the triangle's first vertex is
-    11.5 cm from the home tool point) the error stays below a millimetre."""
+    """With nobody near the filter is the task: the serve/evaluate reference starts at the tool
+    (the lead-in onto the triangle, task_lead_in_s) and the error stays below a millimetre."""
     limits = JointLimits.of_robot(robot)
     tick, run = _closed_loop(robot, limits, lambda t: ObstacleCapsules.empty(), 4.5)
-    assert run["err"][0] > 0.1
+    assert run["err"][0] < 1e-6  # no start offset to close (without the lead-in: 11.5 cm)
     steady = run["err"][1000:]
     assert np.sqrt(np.mean(steady**2)) < 1e-3 and steady.max() < 2e-3
 

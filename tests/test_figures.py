@@ -217,9 +217,9 @@ def test_claims_box_is_drawn_from_the_metrics_given(runs):
 def test_controller_curves_come_from_the_runs_with_one_style_per_name(runs):
     metrics, extra = runs["sim3"]
     m = paper.json_clean(metrics)
-    more = {**extra, "cbf": replace(extra["VL"])}  # an extra controller's run, drawn like any other
+    more = {**extra, "qp_extra": replace(extra["VL"])}  # one more extra controller's run (sim3 has cbf already)
     fig, again = _draw("sim3", m, more), _draw("sim3", m, more)
-    style = controller_style("cbf")
+    style = controller_style("qp_extra")
     assert style.label.endswith("(not in the paper)")
     assert style.color not in {controller_style(n).color for n in ("VIC", "TJ", "VL")}
     data_axes = [ax for ax in fig.axes if ax.get_gid() != "claims"]

@@ -253,7 +253,14 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource, DrivesLink):
         return self._thread is not None and self._thread.is_alive()
 
     def report(self) -> dict:
-        return self.report_acc.report(self.rejects.total)
+        """The run's report (app.sim.report); with ``cbf_infeasible_ticks`` (ticks the cbf filter's
+        QP answered with its "get no closer" relaxation, since the controller was last built) when
+        the controller is cbf."""
+        rep = self.report_acc.report(self.rejects.total)
+        relaxed = getattr(self._tick.controller, "infeasible_ticks", None)
+        if relaxed is not None:
+            rep["cbf_infeasible_ticks"] = int(relaxed)
+        return rep
 
     def last_tick_summary(self) -> tuple[float, float, float, float] | None:
         """``(min obstacle distance [m], min self distance [m], ||r_+||, tracking error [m])`` of

@@ -42,6 +42,7 @@ SETTINGS: dict[str, dict] = {
     "K50 d̄_C 0.15": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK, "dbar_C_m": 0.15},
     "K50 d̄_C 0.10": {"K_x": 50.0, "B_x": 14.1421, **SERVE_TASK, "dbar_C_m": 0.10},
 }
+DEFAULT_SETTING = "K50"  # the defaults of serve, record and evaluate
 FREE_MOTION = "stand_far"  # the control case: nobody within d̄_C
 DECIMALS = 6
 
@@ -127,10 +128,9 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
         for (s, v), x, y in zip(pts, xs, ys):
             ax.annotate(s + (f", {v['contacts']} contact" if v["contacts"] else ""), (x, y), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
-    if reference:
-        lo, hi = reference["tracking_rms_m"]
-        ax.axvspan(lo, hi, color="0.9", lw=0, label=reference["label"])
-        ax.axvline(2 * hi, color="0.5", ls=":", lw=0.9, label="2x its worst RMS (issue 13's bar)")
+    if reference:  # the bar of issue 13: VIC's RMS at most 2x the cbf filter's (measured here)
+        ax.axvline(2 * reference["tracking_rms_m"], color="0.5", ls=":", lw=0.9,
+                   label=f"2 x cbf's pooled RMS ({reference['setting']})")
     ax.axhline(0.125, color="k", ls="--", lw=0.7)
     ax.set_xscale("log")
     worst = [v["clearance_min_m"] for per in agg.values() for v in per.values() if v["clearance_min_m"] is not None]
@@ -146,8 +146,14 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
     plt.close(fig)
 
 
-#: the QP-CBF filter's tracking range on the same motions, reported in issue 13 (not measured here)
-CBF_REFERENCE = {"tracking_rms_m": (0.007, 0.06), "label": "QP-CBF filter's RMS range (issue 13)"}
+def cbf_reference(agg: dict) -> dict | None:
+    """The cbf filter's pooled tracking RMS as measured in this run (its default setting, else its
+    first), or None when cbf did not run."""
+    per = agg.get("cbf")
+    if not per:
+        return None
+    name = DEFAULT_SETTING if DEFAULT_SETTING in per else next(iter(per))
+    return {"setting": name, "tracking_rms_m": per[name]["tracking_rms_m"]}
 
 
 def format_markdown(doc: dict) -> str:
@@ -167,8 +173,8 @@ def format_markdown(doc: dict) -> str:
             lines.append(f"| {c} | {sname} | {f(v['tracking_rms_m'])} | {f(v['clearance_min_m'])} | "
                          f"{f(v['clearance_mean_m'])} | {v['contacts']} | {f(v['free_rms_m'], 4)} |")
     lines += ["", "VL has no d̄_C (its activation is the d_m of (36)), so its rows with another d̄_C repeat its rows "
-              "without. Contacts count self contacts too. The QP-CBF filter's tracking (issue 13: RMS 0.007–0.06 m "
-              "on these motions) is drawn as a band in tradeoff.png until its controller is registered and runs here."]
+              "without. cbf ignores the task gains and d̄_C (its margin is `cbf_margin_m`), so it runs at the default "
+              "setting only; the dotted line in tradeoff.png is 2 x its measured pooled RMS. Contacts count self contacts too."]
     return "\n".join(lines) + "\n"
 
 
@@ -214,9 +220,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     doc = {"schema": "riskspace-tradeoff/1", "settings": settings, "controllers": controllers,
            "avoidable": avoidable, "free_motion": FREE_MOTION, "rows": rows, "aggregate": agg,
-           "cbf_reference": {"tracking_rms_m": list(CBF_REFERENCE["tracking_rms_m"]), "source": "issue 13"}}
+           "cbf_reference": cbf_reference(agg)}
     (out / "tradeoff.json").write_text(json.dumps(_round(doc), indent=1, sort_keys=True, allow_nan=False) + "\n")
-    plot(agg, out / "tradeoff.png", CBF_REFERENCE)
+    plot(agg, out / "tradeoff.png", cbf_reference(agg))
     (out / "tradeoff.md").write_text(format_markdown(_round(doc)))
     for c, per in agg.items():
         for s, v in per.items():

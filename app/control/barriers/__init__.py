@@ -86,8 +86,8 @@ class CapsuleBarriers:
         return tab, keep
 
     def rows(self, kin, obstacles) -> BarrierRows:
-        """The rows at ``kin`` (compiled: app.control._barrier_kernels; :meth:`rows_numpy` is the oracle)."""
-        from app.control._barrier_kernels import barrier_rows
+        """The rows at ``kin`` (compiled: app.control.barriers._kernels; :meth:`rows_numpy` is the oracle)."""
+        from app.control.barriers._kernels import barrier_rows
 
         tab, keep = self._pairs(obstacles.count)
         ar = self._arrays.get(obstacles.count)
