@@ -239,3 +239,22 @@ def test_serve_command_starts_and_stops_cleanly(tmp_path):
         assert proc.wait(20) == 0
     finally:
         proc.kill()
+
+
+def test_connections_send_without_nagle_delay(server):
+    """Every accepted connection has TCP_NODELAY: uvicorn writes a response's head and body
+    separately, and with Nagle on a keep-alive client waited out its delayed ACK (~40 ms) for
+    every body after the first (measured: 44 ms per GET /api/state with httpx, 2 ms with curl).
+    asyncio sets TCP_NODELAY only on sockets whose proto is IPPROTO_TCP, so the API's own
+    listening socket must be created with it."""
+    api = server[1]
+    with socket.create_connection((api.host, api.port)) as s:
+        for _ in range(2):  # keep-alive: the second answer is the one Nagle used to hold back
+            s.sendall(f"GET /api/health HTTP/1.1\r\nHost: {api.host}:{api.port}\r\n\r\n".encode())
+            buf = b""
+            while b"\r\n\r\n" not in buf:
+                buf += s.recv(65536)
+        conns = list(api._server.server_state.connections)
+        socks = [c.transport.get_extra_info("socket") for c in conns if getattr(c, "transport", None) is not None]
+        assert socks, "no accepted connection found"
+        assert all(sk.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for sk in socks)

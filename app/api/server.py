@@ -338,7 +338,9 @@ class ApiServer:
     def start(self, timeout_s: float = 10.0) -> "ApiServer":
         # bind here, in the caller's thread, so a busy port is a clear error and not a dead thread
         fam = socket.AF_INET6 if ":" in self.host else socket.AF_INET
-        sock = socket.socket(fam, socket.SOCK_STREAM)
+        # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on such sockets' connections, and
+        # without it a keep-alive client waits ~40 ms (delayed ACK) for every answer after the first
+        sock = socket.socket(fam, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind((self.host, self.port))
