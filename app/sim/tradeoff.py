@@ -126,13 +126,17 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
         ax.scatter(xs, [v["clearance_min_m"] for _, v in pts], marker=markers.get(c, "x"), facecolors="none",
                    edgecolors=line.get_color(), s=30, label=f"{c} (worst clearance)")
         for (s, v), x, y in zip(pts, xs, ys):
-            ax.annotate(s + (f", {v['contacts']} contact" if v["contacts"] else ""), (x, y), fontsize=7,
+            n = v["contacts"]
+            ax.annotate(s.replace("d̄_C", r"$\bar d_C$") + (f", {n} contact{'s' if n > 1 else ''}" if n else ""), (x, y), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
     if reference:  # the bar of issue 13: VIC's RMS at most 2x the cbf filter's (measured here)
         ax.axvline(2 * reference["tracking_rms_m"], color="0.5", ls=":", lw=0.9,
                    label=f"2 x cbf's pooled RMS ({reference['setting']})")
     ax.axhline(0.125, color="k", ls="--", lw=0.7)
     ax.set_xscale("log")
+    from matplotlib.ticker import NullFormatter
+
+    ax.xaxis.set_minor_formatter(NullFormatter())  # decade labels only: the minor ones overlapped
     worst = [v["clearance_min_m"] for per in agg.values() for v in per.values() if v["clearance_min_m"] is not None]
     ax.set_ylim(bottom=min([0.0] + worst) - 0.01)
     ax.axhline(0.0, color="r", lw=0.6)  # below: contact
@@ -140,9 +144,9 @@ def plot(agg: dict, path: Path, reference: dict | None = None) -> None:
     ax.set_ylabel("closest approach to a person [m]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("clearance against tracking (avoidable motions a person enters; dashed: 0.5 x the default d̄_C)", fontsize=9)
+    ax.set_title("clearance against tracking (avoidable motions a person enters; dashed: $0.5\\,\\bar d_C$ of the default)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=100, metadata={"Software": None})
+    fig.savefig(path, dpi=150, metadata={"Software": None})
     plt.close(fig)
 
 
