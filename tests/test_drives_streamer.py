@@ -374,6 +374,8 @@ def test_a_jump_becomes_a_ramp_at_the_speed_limit(rig):
     s.arm()
     assert wait_for(lambda: abs(s.status()["joints"][1]["commanded_rad"] - 1.0) < 1e-9, 3.0), s.status()["last_stop"]
     cfg = s.config.by_joint("elbow")
+    # the status says "commanded" once the LA is written; the emulator logs it when it has read it
+    assert wait_for(lambda: [e.arg for e in emu.entries("elbow", "LA", since=t_arm)][-1:] == [cfg.counts(1.0)], 3.0)
     las = [e.arg for e in emu.entries("elbow", "LA", since=t_arm)]
     steps = np.diff(las)
     assert steps.max() <= cfg.max_speed_rad_s * 0.005 * cfg.counts_per_rad + 1  # never more than v_max x 5 ms

@@ -83,6 +83,8 @@ def collect_frames(path, overrides: dict | None = None, progress: bool = False) 
                 t = times[-1] + 1.0 / 30.0
             else:
                 t = s.t_s
+            if times and t == times[-1]:  # tick 0 twice: the engine's first snapshot (before any frame), kept,
+                return  # then tick 0's result; the timeline stays strictly increasing
             frames.append(s)
             times.append(t)
 
