@@ -439,3 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_command(argv[0], OWN_PARSERS[argv[0]], argv[1:])
     args = build_parser().parse_args(argv)
     return run_command(args.cmd, args.fn, args)
+
+
+if __name__ == "__main__":  # python -m app.cli (python -m app works too)
+    raise SystemExit(main())

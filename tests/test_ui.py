@@ -308,7 +308,7 @@ def test_locked_until_the_token_is_typed(live):
     thumb = page.locator(f'[id="{ui.element_id(ui.tuning.controls["dbar_C_m"])}"] [role=slider]')
     exact = page.locator(f'[id="{ui.element_id(ui.tuning.controls["sigma_thre:exact"])}"]')
     assert _wait(lambda: thumb.get_attribute("aria-disabled") == "true")
-    assert exact.is_disabled() and page.get_by_role("button", name="paper defaults").is_disabled()
+    assert exact.is_disabled() and page.get_by_role("button", name="defaults", exact=True).is_disabled()
     assert page.get_by_role("button", name="STOP").is_enabled()
     box = page.locator(f"xpath=//label[@for='{ui.element_id(ui.unlock_elements['token'])}']/../../following-sibling::div//input")
     box.fill("wrong", force=True)

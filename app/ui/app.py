@@ -53,9 +53,9 @@ MIN_GAP_S = 0.005  # at least this long outside server.atomic() between two fram
 
 
 def help_markdown() -> str:
-    """The Help tab: the regions, the view, and every slider with the paper's default."""
+    """The Help tab: the regions, the view, and every slider with its default (and the paper's)."""
     text = (STATIC_DIR / "help.md").read_text(encoding="utf-8")
-    rows = ["", "#### The parameters (defaults = the paper's §4.3 values)", "",
+    rows = ["", "#### The parameters (defaults: serve's; each help says where the paper differs)", "",
             "| parameter | default | what it does |", "|---|---|---|"]
     for name, s in P.SPECS.items():
         if s.kind == "float":

@@ -148,7 +148,7 @@ class TuningPanel:
                                 "cbf: control-barrier QP safety filter (not in the paper)")
             self._dropdown("task", "task", p, S["task"].choices,
                            hint="triangle: Exp. 1 Cartesian impedance · hold: joint impedance at home")
-            b = gui.add_button("paper defaults", hint="every parameter back to the paper's §4.3 values (controller and task kept)")
+            b = gui.add_button("defaults", hint="every parameter back to serve's defaults (controller and task kept): the paper's §4.3 values except k_r = 400, b_r = 40 and the serve task (README: Task tracking)")
             b.on_click(self._defaults)
 
     # ------------------------------------------------------------------ change path
@@ -312,7 +312,7 @@ class TuningPanel:
     def _defaults(self, event):
         d = P.defaults()
         keep = ("controller", "task")
-        self.change({k: v for k, v in d.items() if k not in keep}, None, event.client, label="paper defaults", event=event)
+        self.change({k: v for k, v in d.items() if k not in keep}, None, event.client, label="defaults", event=event)
 
     @staticmethod
     def _task_zeta_html(p):
