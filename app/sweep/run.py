@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from app.errors import RiskspaceError
+from app.runtime.replay import flatten  # the report's fields as columns, as the what-if table has them
 from app.sweep.grid import point_label
 
 SHIP_MODES = ("auto", "path", "bytes")
@@ -208,17 +209,6 @@ def _row(path, point: dict, value: dict | None, error: str | None) -> dict:
         row["truncated"] = value["truncated"]
     row["error"] = error or ""
     return row
-
-
-def flatten(report: dict, prefix: str = "") -> dict:
-    """``{"time_in_region_s": {"S_o": 1.0}}`` -> ``{"time_in_region_s.S_o": 1.0}``."""
-    out = {}
-    for k, v in report.items():
-        if isinstance(v, dict):
-            out.update(flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def _bar(total: int, progress: bool):
