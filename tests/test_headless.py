@@ -203,3 +203,26 @@ def test_both_engines_implement_the_engine_handle():
                            "load_scenario", "start_recording", "stop_recording", "recording_status", "report", "stop")
                if not hasattr(EngineProcess, n)]
     assert not missing
+
+
+def test_a_recording_made_before_a_parameter_existed_replays_with_the_behaviour_it_had(tmp_path):
+    """Parameters added after a recording was made (the serve task's lead-in, position-first
+    weight and posture, SSM) must take the value that reproduces the recorded behaviour, not
+    today's default: an old exp2 recording replayed with today's task defaults "DIFFERS by up to
+    2.84 rad". Simulated here by recording with those values and deleting them from the meta."""
+    from app.runtime import params as P
+    from app.runtime.recording import read_recording
+    from app.runtime.replay import LEGACY_PARAMS, replay
+
+    assert set(LEGACY_PARAMS) <= set(P.SPECS)
+    assert any(LEGACY_PARAMS[k] != P.SPECS[k].default for k in LEGACY_PARAMS)  # else the test tests nothing
+    run = tmp_path / "old.mcap"
+    eng = Engine(EngineConfig(realtime=False, scenario="exp2", source="sim:exp2"), params=dict(LEGACY_PARAMS))
+    eng.start_recording(run)
+    eng.run_ticks(1500)
+    eng.stop_recording()
+    rec = read_recording(run)
+    for k in LEGACY_PARAMS:
+        rec.meta["params"].pop(k)  # a recording from before these parameters
+    res = replay(run, rec=rec)
+    assert res.identical, res.max_diff

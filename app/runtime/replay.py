@@ -30,9 +30,17 @@ class ReplayResult:
     engine: Engine
 
 
+#: parameters added after recordings existed, with the value that reproduces what a recording
+#: made before them did (a recording's params lack them): SSM (issue 8) and the serve task's
+#: lead-in, position-first weight and null-space posture (issue 13). Today's defaults differ.
+LEGACY_PARAMS = {"ssm": False, "task_lead_in_s": 0.0, "W_ori": 1.0, "K_null": 0.0}
+
+
 def make_engine(rec: RecordingData, overrides: dict | None = None) -> Engine:
     meta = rec.meta
-    params = P.apply_changes(P.apply_changes(P.defaults(), meta["params"]), overrides or {})
+    recorded = dict(meta["params"])
+    absent = {k: v for k, v in LEGACY_PARAMS.items() if k not in recorded}  # an older recording
+    params = P.apply_changes(P.apply_changes(P.apply_changes(P.defaults(), absent), recorded), overrides or {})
     cfg = EngineConfig(
         rate_hz=meta["rate_hz"], realtime=False, seed=meta.get("seed", 0), scenario=None,
         source=f"replay of {meta.get('source')}", stale_after_s=meta.get("stale_after_s", 0.2),
