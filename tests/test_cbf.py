@@ -167,7 +167,7 @@ def test_infeasible_qp_falls_back_to_get_no_closer_and_is_counted(robot):
     answers the relaxation (task dropped, the escape rows as J_d q̇ >= 0, the arm's speed
     limits kept), counts it, and the command still moves the hand away."""
     limits = JointLimits.of_robot(robot)
-    ctrl = CBFFilter(robot, CBFParams(), robot.q_home_rad, limits=limits)
+    ctrl = CBFFilter(robot, CBFParams(rate_hz=1.0 / DT), robot.q_home_rad, limits=limits)  # a QP every tick
     q = robot.q_home_rad
     kin = robot.kinematics(q, np.zeros(robot.n))
     tool = robot.tool(kin)
@@ -267,3 +267,33 @@ def test_evaluate_scores_cbf_beside_the_others(tmp_path):
     assert "| motion | vic | cbf |" in side
     clr = rows["cbf"]["min_distance_m"]
     assert f"| jab_1ms | {rows['vic']['min_distance_m']:.3f} | {clr:.3f} |" in side
+
+
+def test_the_qp_runs_at_its_rate_and_holds_the_command_between(robot):
+    """cbf_rate_hz = 200 at 1 kHz: a QP on the first tick and every 5th after (counted in ticks),
+    the joint-velocity command held in between; the person is still kept outside the margin."""
+    limits = JointLimits.of_robot(robot)
+    every = int(round(1.0 / (200.0 * DT)))
+    tick, run = _closed_loop(robot, limits, _walking_torso(), 1.0, cbf_rate_hz=200.0)
+    n = len(run["q"])
+    assert tick.controller.solves == -(-n // every)  # ceil: ticks 0, every, 2 every, ...
+    assert run["d"].min() >= P.defaults()["cbf_margin_m"] - 2e-3
+    _, every_tick = _closed_loop(robot, limits, _walking_torso(), 1.0, cbf_rate_hz=20000.0)  # every tick
+    assert not np.array_equal(every_tick["q"], run["q"])  # the hold is real, not a renamed every-tick QP
+
+
+def test_a_recording_started_between_two_solves_replays_bit_for_bit(tmp_path):
+    """The live filter restarts its schedule when a recording starts, so its replay (a fresh
+    filter, solving on its first tick) solves on the same ticks."""
+    from app.runtime.engine import Engine, EngineConfig
+    from app.runtime.replay import replay
+
+    eng = Engine(EngineConfig(rate_hz=1000.0, realtime=False, scenario="exp2", source="sim:exp2"),
+                 {"controller": "cbf", "cbf_rate_hz": 200.0})
+    eng.run_ticks(7)  # mid-way between two solves
+    path = tmp_path / "mid.mcap"
+    eng.start_recording(path)
+    eng.run_ticks(400)
+    eng.stop_recording()
+    res = replay(path)
+    assert res.identical and res.states_compared > 10

@@ -40,11 +40,15 @@ squares miss of the escape the full rows asked for, ``½ Σ (J_d,i v - b_i)²`` 
 ``ε||v||²``). :attr:`CBFFilter.infeasible_ticks` counts them (observation only: it never changes a
 command; evaluate reports it as ``cbf_infeasible_ticks``).
 
-Rate: the QP runs every tick (no hold) at the loop's rate (1 kHz by default): it is a pure function
-of the tick's inputs like the other controllers, so runs and replays stay deterministic bit for
-bit (a held command would be state that a recording starting mid-run cannot reproduce). Its cost
-is the "cbf tick" line of ``riskspace bench`` (the whole bounded tick at 1 kHz, on the standard
-scene: 19 human capsules, 63 barrier rows); it fits the 1 ms period, not the paper's 20 kHz.
+Rate: the QP runs at ``rate_hz`` (200 Hz by default, ``cbf_rate_hz``): on the first tick after the
+filter is built or :meth:`CBFFilter.restart_hold` (the engine calls it when a recording starts), then
+every ``round(1 / (rate_hz T))``-th tick; in between, the joint-velocity command is held and only
+turned into ``q̈`` against the current ``q̇`` and the box. The schedule counts ticks, never time,
+so runs and replays stay deterministic bit for bit, a recording starting mid-run included (both
+solve on its first tick). Why not every tick: the solve takes ~400 µs median idle on the standard
+scene (19 human capsules, 63 barrier rows), and live in ``serve`` at 1 kHz every tick gave a tick
+p50 of 736 µs, p99 2.1 ms and 8.5 % overruns; at 200 Hz it fits. Between solves a person at 2 m/s
+moves 1 cm, inside the 5 cm margin.
 
 Output: ``q̈ = (q̇_cmd − q̇)/T``, the velocity servo VL uses, bounded by the engine's joint-limit
 box (app.control.limits). The QP has already put safety first, so the whole command is the
@@ -74,6 +78,7 @@ CBF_RANGES = {
     "alpha_1_s": ranges.Range(1e-3, 1e3, "1/s", tune=(0.1, 200.0)),
     "margin_m": ranges.Range(0.0, 0.5, "m", tune=(0.0, 0.3)),
     "K_1_s": ranges.Range(1e-3, 1e4, "1/s", tune=(0.1, 500.0)),
+    "rate_hz": ranges.Range(1.0, 1e5, "Hz", tune=(10.0, 20000.0)),
 }
 POSTURE_COST = 1e-2  # pink cost of the posture task [cost/rad] against the tool's 1 [cost/m]
 SELF_MARGIN_M = 0.01  # barrier margin between the arm's own links (enabled self pairs)
@@ -91,6 +96,7 @@ class CBFParams:
     alpha_1_s: float = 10.0
     margin_m: float = 0.05
     K_1_s: float = 20.0
+    rate_hz: float = 200.0  # how often the QP is solved (the command is held in between)
 
     def __post_init__(self):
         for f, r in CBF_RANGES.items():
@@ -134,6 +140,9 @@ class CBFFilter:
         self.track_tool = bool(track_tool)
         self.a_max = a_max
         self.infeasible_ticks = 0
+        self.solves = 0  # QPs solved (the rest of the ticks held the command)
+        self._held: QPSolution | None = None
+        self._since = 0  # ticks since the held solution was solved
         self.model = pin.Model(robot.model)  # pink writes its limit objects onto the model: our own copy
         self.data = self.model.createData()
         self._frame = FrameTask("tool", position_cost=1.0, orientation_cost=0.0)
@@ -213,7 +222,12 @@ class CBFFilter:
         from app.geometry.capsules import ObstacleCapsules
 
         obstacles = ObstacleCapsules.empty() if obstacles is None else obstacles
-        sol = self.solve(kin, task.ref, dt_s, obstacles)
+        every = max(1, int(round(1.0 / (self.params.rate_hz * dt_s))))
+        if self._held is None or self._since >= every:
+            self._held, self._since = self.solve(kin, task.ref, dt_s, obstacles), 0
+            self.solves += 1
+        sol = self._held
+        self._since += 1
         if sol.relaxed:
             self.infeasible_ticks += 1
         qdd, sat, info = self._bound((sol.qd_cmd_rad_s - kin.qd) / dt_s, kin, dt_s)
@@ -223,6 +237,11 @@ class CBFFilter:
                          qd_cmd_rad_s=sol.qd_cmd_rad_s, relaxed=sol.relaxed,
                          min_h_m=float(h.min()) if h.size else float("inf"))
 
+
+    def restart_hold(self) -> None:
+        """Solve on the next tick and count the schedule from there (a recording starts: its
+        replay builds a fresh filter, which solves on its first tick too)."""
+        self._held, self._since = None, 0
 
     def _bound(self, qdd_avoid, kin, dt_s):
         """The whole command as the avoidance part, into the joint-limit box (compiled twins of

@@ -19,7 +19,7 @@ from app.runtime import params as P
 
 TASK_KEYS = ("task", "K_x", "B_x", "K_q", "B_q", "task_lead_in_s", "W_ori", "K_null")
 CONTROLLER_KEYS = ("controller", "k_r", "b_r", "sigma_thre", "psi", "qd_thre_rad_s", "K_x", "B_x",
-                   "cbf_alpha", "cbf_margin_m", "cbf_K", "task")  # cbf: the task chooses its QP's tasks
+                   "cbf_alpha", "cbf_margin_m", "cbf_K", "cbf_rate_hz", "task")  # cbf: the task chooses its QP's tasks
 
 
 def _key(p: dict, names) -> tuple:

@@ -68,6 +68,8 @@ SPECS: dict[str, Spec] = {
                          help="cbf: clearance the barrier keeps from people, h = d - margin"),
     "cbf_K": Spec("float", CBFParams.K_1_s, *CBF_RANGES["K_1_s"].tune, unit="1/s", log=True,
                   help="cbf: task velocity gain (tool position error to velocity, with the reference velocity fed forward)"),
+    "cbf_rate_hz": Spec("float", CBFParams.rate_hz, *CBF_RANGES["rate_hz"].tune, unit="Hz", log=True,
+                        help="cbf: how often the QP is solved; the joint-velocity command is held in between (counted in ticks)"),
     "ssm": Spec("bool", True, help="speed and separation monitoring (ISO/TS 15066 5.5.4): slow the task as the protective separation margin shrinks"),
     "ssm_reaction_s": Spec("float", 0.1, *RANGES["reaction_s"].tune, unit="s", help="SSM: reaction time T_r (sensor frame + filter + loop)"),
     "ssm_uncertainty_m": Spec("float", 0.05, *RANGES["uncertainty_m"].tune, unit="m", help="SSM: C + Z_d + Z_r (intrusion and position uncertainties)"),
@@ -145,7 +147,7 @@ def vic_params(p: dict) -> VICParams:
 
 
 def cbf_params(p: dict) -> CBFParams:
-    return CBFParams(alpha_1_s=p["cbf_alpha"], margin_m=p["cbf_margin_m"], K_1_s=p["cbf_K"])
+    return CBFParams(alpha_1_s=p["cbf_alpha"], margin_m=p["cbf_margin_m"], K_1_s=p["cbf_K"], rate_hz=p["cbf_rate_hz"])
 
 
 def ssm_params(p: dict) -> SSMParams | None:

@@ -32,8 +32,10 @@ class ReplayResult:
 
 #: parameters added after recordings existed, with the value that reproduces what a recording
 #: made before them did (a recording's params lack them): SSM (issue 8) and the serve task's
-#: lead-in, position-first weight and null-space posture (issue 13). Today's defaults differ.
-LEGACY_PARAMS = {"ssm": False, "task_lead_in_s": 0.0, "W_ori": 1.0, "K_null": 0.0}
+#: lead-in, position-first weight and null-space posture, the cbf QP's rate (issue 13). Today's
+#: defaults differ.
+LEGACY_PARAMS = {"ssm": False, "task_lead_in_s": 0.0, "W_ori": 1.0, "K_null": 0.0,
+                 "cbf_rate_hz": 20000.0}  # cbf before its rate: a QP every tick (up to a 20 kHz loop)
 
 
 def make_engine(rec: RecordingData, overrides: dict | None = None) -> Engine:
