@@ -261,3 +261,18 @@ def test_tradeoff_cli_writes_json_md_png(tmp_path, capsys):
     assert (tmp_path / "tradeoff.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert T.main(["--out", str(tmp_path), "--settings", "nope"]) == 2
     assert "unknown setting" in capsys.readouterr().err
+
+
+def test_tradeoff_merge_replaces_what_runs_again(tmp_path):
+    """--merge of a file that already holds a controller x setting, with that pair run again,
+    keeps one set of rows (the pooled numbers and contacts are not counted twice)."""
+    import json
+
+    from app.sim import tradeoff as T
+
+    args = ["--only", "walk_in_stop,stand_far", "--cut", "0.3", "--controllers", "vic", "--settings", "K50", "--quiet"]
+    first, again = tmp_path / "a", tmp_path / "b"
+    assert T.main(["--out", str(first), *args]) == 0
+    assert T.main(["--out", str(again), "--merge", str(first / "tradeoff.json"), *args]) == 0
+    a, b = (json.loads((d / "tradeoff.json").read_text()) for d in (first, again))
+    assert len(b["rows"]) == len(a["rows"]) and b["aggregate"] == a["aggregate"]

@@ -218,6 +218,8 @@ def main(argv=None) -> int:
         controllers += [c for c in old["controllers"] if c not in controllers]
     # unavoidable motions say nothing about the trade-off (the aggregate leaves them out): not run
     run_on = [m for m in motions if avoidable[m.name]]
+    rerun = {(c, s) for c in run_ctrls for s in names}  # a merged file's rows of what runs again are replaced
+    rows = [r for r in rows if (r["controller"], r["setting"]) not in rerun]
     rows += run_grid(run_on, run_ctrls, {k: v for k, v in settings.items() if k in names}, progress=not a.quiet)
     agg = aggregate(rows, avoidable)
     out = Path(a.out)
