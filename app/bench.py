@@ -57,10 +57,10 @@ def run_bench(engine: Backend | str = Backend.NUMBA, ticks: int = 20000, dt_s: f
     q, obstacles, task = standard_scene(robot)
     vic = VirtualImpedance(VICParams())
     if controller == "cbf":
-        from app.control.cbf import CBFFilter
+        from app.control.cbf import CBFFilter, CBFParams
 
-        vic = CBFFilter(robot, q_home_rad=q)
         dt_s = 1e-3
+        vic = CBFFilter(robot, CBFParams(rate_hz=1.0 / dt_s), q_home_rad=q)  # a QP every tick: its full cost
     if bounded:
         tick = ControlTick(robot, vic, task, RiskParams(), limits=JointLimits.of_robot(robot), ssm=SSMParams(),
                            backend=backend)
