@@ -297,3 +297,23 @@ def test_a_recording_started_between_two_solves_replays_bit_for_bit(tmp_path):
     eng.stop_recording()
     res = replay(path)
     assert res.identical and res.states_compared > 10
+
+
+@pytest.mark.parametrize("jump", ["sync", "reset"])
+def test_a_state_set_from_outside_drops_the_held_command(jump):
+    """The drives' sync (arming) or a reset puts the arm somewhere the held joint-velocity command
+    was not solved for: the next tick solves afresh instead of applying it to the new pose."""
+    from app.runtime.engine import Engine, EngineConfig
+
+    eng = Engine(EngineConfig(rate_hz=1000.0, realtime=False, scenario="exp2", source="sim:exp2"),
+                 {"controller": "cbf", "cbf_rate_hz": 200.0})
+    eng.run_ticks(2)  # mid-way between two solves
+    ctrl = eng._tick.controller
+    before = ctrl.solves
+    if jump == "sync":
+        eng.sync_to(eng.robot.q_home_rad + 0.1)
+    else:
+        eng.run_action("reset")
+    eng.running = True
+    eng.run_ticks(1)
+    assert ctrl.solves == before + 1

@@ -41,7 +41,8 @@ squares miss of the escape the full rows asked for, ``½ Σ (J_d,i v - b_i)²`` 
 command; evaluate reports it as ``cbf_infeasible_ticks``).
 
 Rate: the QP runs at ``rate_hz`` (200 Hz by default, ``cbf_rate_hz``): on the first tick after the
-filter is built or :meth:`CBFFilter.restart_hold` (the engine calls it when a recording starts), then
+filter is built or :meth:`CBFFilter.restart_hold` (the engine calls it whenever it sets the state
+instead of integrating it: reset, scenario, the drives' sync at arming, a recording's start), then
 every ``round(1 / (rate_hz T))``-th tick; in between, the joint-velocity command is held and only
 turned into ``q̈`` against the current ``q̇`` and the box. The schedule counts ticks, never time,
 so runs and replays stay deterministic bit for bit, a recording starting mid-run included (both
@@ -239,8 +240,9 @@ class CBFFilter:
 
 
     def restart_hold(self) -> None:
-        """Solve on the next tick and count the schedule from there (a recording starts: its
-        replay builds a fresh filter, which solves on its first tick too)."""
+        """Solve on the next tick and count the schedule from there: the state was set from outside
+        (the held command was solved for another pose), or a recording starts (its replay builds a
+        fresh filter, which solves on its first tick too)."""
         self._held, self._since = None, 0
 
     def _bound(self, qdd_avoid, kin, dt_s):

@@ -30,6 +30,7 @@ class DrivesLink:
             self._end_steps()  # steps run faster than real time: none survives the drives' sync
             self.q = q.copy()
             self.qd = np.zeros(self.robot.n)
+            self._state_jumped()
             self._record("/commands", {"action": "sync", "arg": q.tolist()})
             self.state_out.write(self.k, self.k * self.dt_s, self.q, self.qd, self._stale_braking)
             return {"tick": self.k, "q": self.q.tolist()}

@@ -126,7 +126,17 @@ class Engine(FrameIntake, RecordingControl, SnapshotSource, DrivesLink):
 
     # ------------------------------------------------------------------ construction helpers
 
+    def _state_jumped(self) -> None:
+        """The arm's state was set, not integrated (reset, scenario, the drives' sync, a recording's
+        first tick; live and in replay alike): a controller that holds its command between solves
+        (cbf) solves afresh on the next tick instead of applying a command solved for another pose."""
+        tick = getattr(self, "_tick", None)  # None while __init__ first sets the state
+        restart = getattr(tick.controller, "restart_hold", None) if tick is not None else None
+        if restart is not None:
+            restart()
+
     def _reset_state(self):
+        self._state_jumped()
         self.k = 0
         self.q = self._home.copy()
         self.qd = np.zeros(self.robot.n)

@@ -25,9 +25,7 @@ class RecordingControl:
             # newest frame at once so the person never vanishes from the controller's view
             self._build_human_model()
             self._record("/commands", {"action": "human_reset", "arg": None})
-            restart = getattr(self._tick.controller, "restart_hold", None)
-            if restart is not None:  # cbf: solve on the recording's first tick, as its replay will
-                restart()
+            self._state_jumped()  # cbf: solve on the recording's first tick, as its replay will
             if self._last_frame is not None:
                 self._apply_frame(*self._last_frame)
             return rec.status()

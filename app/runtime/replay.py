@@ -92,6 +92,7 @@ def apply_event(eng: Engine, topic: str, m: dict, overrides: dict) -> None:
         elif action == "sync":  # drives armed: the arm was put at the measured pose
             eng.q = np.asarray(m["arg"], float)
             eng.qd = np.zeros_like(eng.q)
+            eng._state_jumped()  # as the live sync did
         # start / pause / step change the pace, not the trajectory
 
 
