@@ -72,7 +72,7 @@ STEP_WAIT_S = 60.0  # a step call waits at most this long for its ticks (10 000 
 #: refused while the drives are armed (they would move the real arm hard): these actions, a
 #: scenario, and a change of these parameters
 ARMED_REFUSED_ACTIONS = ("reset", "step")
-ARMED_REFUSED_PARAMS = ("task", "controller")
+ARMED_REFUSED_PARAMS = P.ARMED_REFUSED_PARAMS
 DISARM_FIRST = "the drives are armed: disarm first (it would move the real arm)"
 
 

@@ -22,6 +22,9 @@ from app.risk.shaping import PHI_PRESETS, PSI_PRESETS
 from app.risk.space import RiskParams
 
 CONTROLLERS = ("vic", "tj", "vl", "cbf")
+#: parameters refused while the drives are armed (a switch would move the real arm hard); the
+#: engine enforces it (app.runtime.engine), the UI says so before asking
+ARMED_REFUSED_PARAMS = ("task", "controller")
 TASKS = ("triangle", "hold")
 
 

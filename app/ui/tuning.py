@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 from app.errors import ParamError, RiskspaceError
 from app.runtime import params as P
 
-TOUCH_HOLD_S = 0.6
-ARMED_REFUSED = ("task", "controller")  # a switch would move the real arm hard: refused while armed  # after the user moves a control, the poll leaves it alone this long
+TOUCH_HOLD_S = 0.6  # after the user moves a control, the poll leaves it alone this long
 
 
 @dataclass
@@ -160,7 +159,7 @@ class TuningPanel:
             if self.refuse is not None:
                 self.refuse(client)
             return
-        moving = [k for k in ARMED_REFUSED if k in changes and changes[k] != self.engine.params.get(k)]
+        moving = [k for k in P.ARMED_REFUSED_PARAMS if k in changes and changes[k] != self.engine.params.get(k)]
         if moving and event is not None and self.armed():
             if binding is not None:
                 binding.touched_s = 0.0
